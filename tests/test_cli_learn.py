@@ -188,3 +188,18 @@ def test_help_mentions_the_options():
                        ("train", ("--hidden", "--optimizer", "--max-fail", "--plot", "--seed"))):
         p = run_cli(cmd, "--help")
         assert all(w in p.stdout for w in words)
+
+
+def test_train_on_the_paper_dataset_reaches_the_accuracy_goal(paper_dataset, tmp_path):
+    """Issue 3's acceptance command, as a user types it (about 20 s): SCG with the trainscg
+    defaults on whitened inputs; ``--precondition none`` (MATLAB, ~0.69) is checked by
+    bench_learn, which runs both."""
+    out = tmp_path / "m.json"
+    p = run_cli("train", "--paper-dataset", paper_dataset, "--hidden", "15", "--seed", "0", "--json",
+                "--out", out)
+    m = json.loads(p.stdout)
+    assert m["test_accuracy"] >= 0.725, m
+    assert m["optimizer"]["name"] == "scg" and m["optimizer"]["epochs"] == 1000 and m["optimizer"]["max_fail"] == 6
+    assert m["optimizer"]["precondition"] == "whiten" and m["epochs_run"] <= 1000
+    model = json.loads(out.read_text())
+    assert model["training"]["metrics"]["test_accuracy"] == m["test_accuracy"]

@@ -167,38 +167,45 @@ def test_float_ann_logits_within_float32_bound(fw):
 # ------------------------------------------------------------------ closed loop
 @pytest.mark.parametrize("name", ["annmpc_mpc_q32", "annmpc_ann_q16"])
 def test_closed_loop_thd_fixed_point_s1(fw, tiny_model, name):
-    """THD with a fixed-point C in the loop vs the Python float reference (FSMPC / ANNController)
-    on S1.
-
-    FS-MPC's loop is chaotic: one changed decision reorders the switching, and a 2-cycle THD
-    moves by ~10 % (measured below: the one-kick spread of the reference itself). The
-    fixed-point C disagrees with float on a few tenths of a percent of the decisions (cost
-    LSB, 16-bit weights), so the single-run THD is a draw from that spread and is reported
-    (-s), not asserted. Asserted is the closed-loop criterion that does not hinge on one
-    trajectory: ensemble means over the same 10 one-kick perturbations, within 10 % relative."""
+    """Steady-state THD with a fixed-point C in the loop vs the Python float reference
+    (FSMPC / ANNController) on S1, as ``annmpc sil`` measures it: the mean 2-cycle THD over 20
+    consecutive windows (0.07-0.87 s), within 10 % relative. The windows of one run scatter
+    (the loop is chaotic), which is why a single window is not the criterion."""
     kind = fw.entry(name)["kind"]
     if kind == "ann" and tiny_model[1] != "trained":
         pytest.skip("the ANN closed loop needs a trained model (torch not installed)")
-    case = sil.get_case("S1")
-    p = sil.case_params(fw, case, kind)
-    c = CController(fw.mpc_build(p)[0] if kind == "fsmpc" else fw.built, name)
-    py_ctl = lambda: sil.python_reference(fw, kind, p)
-    thd = lambda ctl: summary(run(p, case.load, ctl, 0.14))["thd_percent"]
-    kicks = sil.kick_steps(p, 10, 0.07)
-    py = np.array([thd(sil.Kicked(py_ctl(), k)) for k in kicks])
-    cc = np.array([thd(sil.Kicked(c, k)) for k in kicks])
-    single = (thd(c) - thd(py_ctl())) / thd(py_ctl())
-    print(f"{name} S1 single-run dTHD {100 * single:+.1f} %, one-kick spread of Python sd "
-          f"{100 * py.std(ddof=1) / py.mean():.1f} %, ensemble means {py.mean():.4f} (Python) {cc.mean():.4f} (C)")
-    assert py.std(ddof=1) > 0                              # the kicks do perturb the loop
-    assert abs(cc.mean() - py.mean()) <= 0.10 * py.mean()
+    rep = sil.run_sil(fw, [sil.get_case("S1")], [name])
+    (row,) = rep["rows"]
+    assert row["thd_windows"] == 20 and row["t_end_s"] == pytest.approx(0.87)
+    assert row["bit_exact"] and row["agree_float"] >= 0.99
+    print(f"{name} S1: steady-state dTHD {100 * row['thd_rel_diff']:+.1f} % (2 se {200 * row['thd_rel_se']:.1f} %), "
+          f"first window {row['thd_c_first_window']:.4f} vs {row['thd_python_first_window']:.4f}, "
+          f"window-to-window sd {100 * row['thd_window_rel_sd_python']:.1f} %")
+    assert row["thd_window_rel_sd_python"] > 0.01          # the windows do scatter
+    assert abs(row["thd_rel_diff"]) <= 0.10
+    assert rep["acceptance"]["thd_fixed_within_10pct"] == {f"{name}@S1": True}
 
 
-def test_kicked_changes_exactly_one_decision():
+def test_thd_windows_are_the_papers_window_repeated():
+    from annmpc import metrics
+    from annmpc.simulate import cycle_grid, thd_windows
     p = SystemParams()
-    a = run(p, Resistive(10.0), FSMPC(p), 0.005)
-    b = run(p, Resistive(10.0), sil.Kicked(FSMPC(p), 50), 0.005)
-    assert np.array_equal(a.decisions[:50], b.decisions[:50]) and a.decisions[50] != b.decisions[50]
+    r = run(p, Resistive(10.0), FSMPC(p), 0.16)
+    w = thd_windows(r, windows=2)
+    assert w[0] == summary(r)["thd_percent"]
+    tu, va = cycle_grid(r.t_fine, r.vc_fine.real, p.f)
+    assert w[1] == metrics.thd_percent(tu, va, p.f, 0.11, 2) and w[0] != w[1]
+
+
+def test_run_length_follows_the_windows():
+    case = sil.get_case("S1")
+    assert sil.run_length(case, None, None) == (pytest.approx(0.87), 20)
+    assert sil.run_length(case, None, 5) == (pytest.approx(0.27), 5)
+    assert sil.run_length(case, 0.2, None) == (0.2, 3)
+    with pytest.raises(ConfigError, match="holds 3 THD window"):
+        sil.run_length(case, 0.2, 4)
+    with pytest.raises(ConfigError, match="shorter than the THD window"):
+        sil.run_length(case, 0.1, None)
 
 
 # ------------------------------------------------------------------ realism, regeneration
@@ -291,6 +298,8 @@ def test_cli_sil_table(fw_dir):
     (["--adc-bits", "2"], "ADC bits"),
     (["--controllers", "ann_f32", "--model", "/nonexistent/model.json"], "not found"),
     (["--t-end", "0.05", "--controllers", "mpc_f32", "--cases", "RL"], "THD window"),
+    (["--t-end", "0.2", "--thd-windows", "9", "--controllers", "mpc_f32", "--cases", "RL"], "holds 3 THD window"),
+    (["--thd-windows", "0", "--controllers", "mpc_f32"], "--thd-windows"),
 ])
 def test_cli_sil_usage_errors(fw_dir, args, msg):
     full = args if args[0] == "--firmware" else ["--firmware", str(fw_dir), *args]

@@ -9,7 +9,7 @@ from annmpc.conditions import Condition, get_condition
 from annmpc.config import ConfigError
 from annmpc.dataset import build_dataset
 from annmpc.train import (EarlyStopping, TrainConfig, _Net, confusion_matrix, grid_search, nguyen_widrow,
-                          plot_history, split_indices, train)
+                          plot_history, split_indices, train, whitening)
 
 
 @pytest.fixture(scope="module")
@@ -141,9 +141,52 @@ def test_training_learns_and_keeps_the_best_epoch(tiny, max_fail):
 
 
 def test_zero_epochs_returns_the_initial_network(tiny):
-    r = train(tiny, TrainConfig(hidden=4, epochs=0, seed=2))
+    r = train(tiny, TrainConfig(hidden=4, epochs=0, seed=2, precondition="none"))
     W1, *_ = nguyen_widrow(np.random.default_rng([2, 1, 4]), 4, 8)
     assert np.array_equal(r.model.W1, W1) and r.metrics["epochs_run"] == 0
+    # whitened: Nguyen-Widrow on the whitened inputs, folded back onto the min-max inputs
+    r = train(tiny, TrainConfig(hidden=4, epochs=0, seed=2))
+    tr, _, _ = split_indices(len(tiny.y), 2)
+    pre = whitening(r.model.scale(tiny.X[tr]))
+    W1z, b1z, W2, b2 = nguyen_widrow(np.random.default_rng([2, 1, 4]), 4, pre.T.shape[1])
+    W1, b1 = pre.fold(W1z, b1z)
+    assert np.allclose(r.model.W1, W1, rtol=1e-12, atol=0) and np.allclose(r.model.b1, b1, rtol=1e-12, atol=1e-12)
+    assert np.array_equal(r.model.W2, W2) and r.model.meta["training"]["precondition"] == "whiten"
+
+
+def test_whitening_decorrelates_and_folds_into_the_first_layer():
+    rng = np.random.default_rng(5)
+    s = rng.uniform(-1, 1, (4000, 1))
+    X = np.hstack([s, 0.999 * s + 0.01 * rng.standard_normal((4000, 1)), rng.uniform(-1, 1, (4000, 2)),
+                   np.full((4000, 1), 0.3)])                 # nearly collinear pair + a constant column
+    pre = whitening(X)
+    assert pre.T.shape == (5, 4)                             # the constant direction is dropped
+    Z = pre.apply(X)
+    assert np.allclose(Z.mean(axis=0), 0, atol=1e-12) and np.allclose(np.cov(Z, rowvar=False), np.eye(4), atol=1e-9)
+    W1z, b1z = rng.standard_normal((3, 4)), rng.standard_normal(3)
+    W1, b1 = pre.fold(W1z, b1z)
+    assert np.allclose(X @ W1.T + b1, Z @ W1z.T + b1z, rtol=0, atol=1e-9)
+    with pytest.raises(ConfigError, match="constant"):
+        whitening(np.ones((10, 3)))
+
+
+def test_whitening_speeds_up_scg_on_correlated_inputs():
+    """The case whitening is for: the class is set by a small difference of two large, strongly
+    correlated inputs (like vref - vc). Same data, split, initial draws and 60 SCG epochs."""
+    from annmpc.dataset import Dataset
+    rng = np.random.default_rng(11)
+    n = 3000
+    s = rng.uniform(-1, 1, n)
+    d = rng.uniform(-1, 1, n)
+    X = np.zeros((n, 8))
+    X[:, 0], X[:, 1] = s + 0.02 * d, s                      # the label depends on d = 50 (x0 - x1)
+    X[:, 2:] = rng.uniform(-1, 1, (n, 6))
+    y = np.digitize(d, np.linspace(-1, 1, 8)[1:-1])          # 7 bands of d
+    ds = Dataset(X, y, np.zeros(n, np.int64), np.arange(n) * 1e-5, [get_condition("T1")],
+                 tuple(f"x{i}" for i in range(8)), "test", {})
+    acc = {p: train(ds, TrainConfig(hidden=8, epochs=60, max_fail=1000, precondition=p)).metrics["test_accuracy"]
+           for p in ("none", "whiten")}
+    assert acc["whiten"] > 0.9 and acc["whiten"] > acc["none"] + 0.1, acc
 
 
 @pytest.mark.parametrize("opt", ["adam", "lbfgs"])

@@ -56,6 +56,9 @@ def bench_learn() -> dict:
     out = {"dataset70_regeneration": _entry(bl.bench_dataset(workers=2))}
     if (REFERENCE / "Input_8Features").is_dir():
         out["train_scg_paper_dataset"] = _entry(bl.bench_train_paper(REFERENCE))
+        base = bl.bench_train_paper(REFERENCE, precondition="none")
+        out["train_scg_paper_dataset_matlab_baseline"] = {
+            k: base[k] for k in ("wall_s", "test_accuracy", "best_epoch", "epochs_run", "stop_reason", "optimizer")}
     else:
         out["train_scg_paper_dataset"] = {"skipped": f"paper dataset not found at {REFERENCE}"}
     cl = bl.bench_closed_loop()

@@ -44,17 +44,18 @@ def bench_dataset(workers: int = 2) -> dict:
             "sha256": ds.sha256, "class_shares": ds.class_shares(), **_env()}
 
 
-def bench_train_paper(dataset_dir, *, seed: int = 0, hidden: int = 15) -> dict:
-    """Wall seconds of SCG training (trainscg defaults) on the published 70-condition data."""
+def bench_train_paper(dataset_dir, *, seed: int = 0, hidden: int = 15, precondition: str = "whiten") -> dict:
+    """Wall seconds of SCG training (trainscg defaults) on the published 70-condition data;
+    ``precondition="none"`` is MATLAB's own behaviour, the baseline of the default."""
     from .dataset import import_paper_dataset
     from .train import TrainConfig, train
     ds = import_paper_dataset(dataset_dir)
-    cfg = TrainConfig(hidden=hidden, seed=seed)
+    cfg = TrainConfig(hidden=hidden, seed=seed, precondition=precondition)
     t0 = time.perf_counter()
     r = train(ds, cfg)
     wall = time.perf_counter() - t0
     m = r.metrics
-    return {"name": "train_paper_scg", "wall_s": wall, "goal_s": TRAIN_GOAL_S, "meets_goal": wall <= TRAIN_GOAL_S,
+    return {"name": "train_paper_scg" + ("" if precondition == "whiten" else f"_{precondition}"), "wall_s": wall, "goal_s": TRAIN_GOAL_S, "meets_goal": wall <= TRAIN_GOAL_S,
             "accuracy": m["test_accuracy"], "accuracy_goal": ACCURACY_GOAL,
             "meets_accuracy_goal": m["test_accuracy"] >= ACCURACY_GOAL,
             **{k: m[k] for k in ("train_accuracy", "val_accuracy", "test_accuracy", "val_cross_entropy",
@@ -139,6 +140,9 @@ def main(argv=None) -> int:
         res["train_paper"] = bench_train_paper(a.paper_dataset)
         print(f"train (paper data): {res['train_paper']['wall_s']:.1f} s, test accuracy "
               f"{res['train_paper']['accuracy']:.4f}", file=sys.stderr)
+        res["train_paper_matlab"] = bench_train_paper(a.paper_dataset, precondition="none")
+        print(f"train (paper data, no preconditioning as in MATLAB): {res['train_paper_matlab']['wall_s']:.1f} s, "
+              f"test accuracy {res['train_paper_matlab']['accuracy']:.4f}", file=sys.stderr)
         res["compare_paper"] = compare_paper(a.paper_dataset)
     if not a.skip_closed_loop:
         res["closed_loop"] = bench_closed_loop()

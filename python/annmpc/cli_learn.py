@@ -92,7 +92,7 @@ def cmd_train(a) -> int:
         raise UsageError("--batch-size applies to --optimizer adam (scg and lbfgs are full batch)")
     cfg = TrainConfig(hidden=hiddens[0], optimizer=a.optimizer, epochs=a.epochs, max_fail=a.max_fail,
                       min_grad=a.min_grad, sigma=a.sigma, lambda_=a.lambda_, lr=a.lr, seed=a.seed,
-                      threads=a.threads, **({"batch_size": a.batch_size} if a.batch_size else {}))
+                      threads=a.threads, precondition=a.precondition, **({"batch_size": a.batch_size} if a.batch_size else {}))
     if a.dataset:
         from .dataset import load_dataset
         ds = load_dataset(a.dataset)
@@ -197,6 +197,10 @@ def register(sub) -> None:
     n.add_argument("--lambda", dest="lambda_", type=_nonneg_float, default=5e-7, help="SCG lambda (default 5e-7)")
     n.add_argument("--lr", type=_nonneg_float, help="learning rate of adam (default 0.01) or lbfgs (default 1)")
     n.add_argument("--batch-size", type=int, help="adam's minibatch size (default 512; an epoch is one shuffled pass)")
+    n.add_argument("--precondition", choices=("whiten", "none"), default="whiten",
+                   help="whiten (default): the optimiser works on PCA-whitened inputs, folded back into the "
+                        "first layer, so model.json holds the same network on min-max inputs; none: MATLAB's "
+                        "behaviour (about 0.69 test accuracy on the paper's data instead of 0.74)")
     n.add_argument("--seed", type=int, default=0, help="split and initialisation seed (default 0)")
     n.add_argument("--threads", type=int, default=1, help="torch threads (default 1; results are reproducible for "
                                                          "a given seed and thread count)")

@@ -32,7 +32,7 @@ def _short(name: str) -> str:
 def print_table(report: dict, out=sys.stdout) -> None:
     rows = report["rows"]
     hdr = ("controller", "case", "C src", "steps", "agree ref %", "dis (tie)", "bit-exact", "agree float %",
-           "agree exact %", "THD C %", "THD py %", "dTHD %", "C steps/s")
+           "agree exact %", "THD C %", "THD py %", "dTHD %", "+-2se %", "C steps/s")
     table = []
     for r in rows:
         fixed = r["arithmetic"] == "fixed"
@@ -42,23 +42,13 @@ def print_table(report: dict, out=sys.stdout) -> None:
             ("yes" if r.get("bit_exact") else "NO") if fixed else "-",
             _pct(r.get("agree_float")), _pct(r.get("agree_exact")),
             _num(r["thd_c"], ".3f"), _num(r["thd_python"], ".3f"), _num(100 * r["thd_rel_diff"], "+.1f"),
-            _num(r["c_steps_per_s"], ",.0f")))
+            _num(200 * r["thd_rel_se"], ".1f"), _num(r["c_steps_per_s"], ",.0f")))
     w = [max(len(h), *(len(t[i]) for t in table)) if table else len(h) for i, h in enumerate(hdr)]
     line = lambda cells: "  ".join(c.rjust(w[i]) if i >= 3 else c.ljust(w[i]) for i, c in enumerate(cells))
     print(line(hdr), file=out)
     print("  ".join("-" * x for x in w), file=out)
     for t in table:
         print(line(t), file=out)
-    ens = [r for r in rows if "thd_ensemble" in r]
-    if ens:
-        print(f"\nTHD spread: {report['spread_seeds']} runs each, one decision replaced by its runner-up "
-              f"(same instants for Python and C); mean [min, max] %:", file=out)
-        for r in ens:
-            e = r["thd_ensemble"]
-            print(f"  {_short(r['controller']):<10} {r['case']:<5} python {e['python']['mean']:.3f} "
-                  f"[{e['python']['min']:.3f}, {e['python']['max']:.3f}]   C {e['c']['mean']:.3f} "
-                  f"[{e['c']['min']:.3f}, {e['c']['max']:.3f}]   means differ {100 * e['rel_diff_of_means']:+.1f} %",
-                  file=out)
     a = report["acceptance"]
     print("", file=out)
     if a["float32_agree"] is not None:
@@ -71,8 +61,11 @@ def print_table(report: dict, out=sys.stdout) -> None:
         miss = [k for k, ok in a["thd_fixed_within_10pct"].items() if not ok]
         print(f"THD with fixed-point C within 10 % of the Python float reference: "
               f"{len(a['thd_fixed_within_10pct']) - len(miss)}/{len(a['thd_fixed_within_10pct'])}"
-              + (f" (outside: {', '.join(_short(m) for m in miss)}; a 2-cycle THD of FS-MPC is chaotic, "
-                 f"see --spread N)" if miss else ""), file=out)
+              + (f" (outside: {', '.join(_short(m) for m in miss)})" if miss else ""), file=out)
+    W = sorted({r["thd_windows"] for r in rows})
+    if W:
+        print(f"THD = mean of {'/'.join(map(str, W))} consecutive 2-cycle windows from {report['thd_start_s']:g} s "
+              f"(steady state; +-2se: the sampling error of dTHD from the window-to-window scatter)", file=out)
 
 
 def _progress(total: int, disable: bool):
@@ -99,14 +92,13 @@ def cmd_sil(a) -> int:
     names = sil.resolve_controllers(fw, a.controllers)
     if (a.model_L is not None or a.model_C is not None) and not any(fw.entry(n)["kind"] == "fsmpc" for n in names):
         raise UsageError("--model-L/--model-C apply to the MPC controllers only")
-    if not (0 <= a.spread <= 100):
-        raise UsageError(f"--spread must be in 0..100, got {a.spread}")
     if any(fw.entry(n)["kind"] == "ann" for n in names):
         _ = fw.model                            # fail now, not after the MPC runs, if it is missing
-    total = sil.total_steps(fw, cases, names, t_end=a.t_end, apply=a.apply, spread=a.spread)
+    total = sil.total_steps(fw, cases, names, t_end=a.t_end, apply=a.apply, thd_windows=a.thd_windows)
     bar, cb = _progress(total, a.no_progress or not sys.stderr.isatty())
     try:
-        report = sil.run_sil(fw, cases, names, t_end=a.t_end, apply=a.apply, realism=realism, spread=a.spread,
+        report = sil.run_sil(fw, cases, names, t_end=a.t_end, apply=a.apply, realism=realism,
+                             thd_windows=a.thd_windows,
                              progress=cb, keep_sims=bool(a.plot))
     finally:
         if bar is not None:
@@ -120,7 +112,7 @@ def cmd_sil(a) -> int:
             path = base if len(sims) == 1 else base.with_name(f"{base.stem}-{_short(name)}-{case}{base.suffix or '.png'}")
             row = next(r for r in report["rows"] if r["controller"] == name and r["case"] == case)
             title = (f"SIL {_short(name)} | {case}: {row['load']} | THD C {row['thd_c']:.3f} %, "
-                     f"Python {row['thd_python']:.3f} % (dotted: Python v_ca)")
+                     f"Python {row['thd_python']:.3f} % ({row['thd_windows']} windows; dotted: Python v_ca)")
             waveforms(sim_c, path, title=title, overlay=sim_py, overlay_label=f"Python {row['python_reference']} v_ca")
             plots.append(str(path))
         report["plots"] = plots
@@ -151,7 +143,7 @@ def register(sub) -> None:
                         f"at Table II); default {','.join(DEFAULT_CASES)}")
     p.add_argument("--controllers", help="comma-separated controller names, prefix optional "
                                          "(e.g. mpc_f32,ann_q16); default: all in the manifest")
-    p.add_argument("--t-end", type=_si, help="simulated time per run [s] (default 0.14)")
+    p.add_argument("--t-end", type=_si, help="simulated time per run [s] (default: 0.07 s + the THD windows)")
     p.add_argument("--apply", choices=("c", "python"), default="c",
                    help="whose decision drives the plant in the lockstep (default c)")
     g = p.add_argument_group("realism (all off by default)")
@@ -163,10 +155,10 @@ def register(sub) -> None:
     g.add_argument("--model-L", dest="model_L", type=_si,
                    help="the MPC controllers' model believes this filter L [H] (the plant keeps the case's)")
     g.add_argument("--model-C", dest="model_C", type=_si, help="the MPC controllers' model believes this C [F]")
-    p.add_argument("--spread", type=int, default=0, metavar="N",
-                   help="also run N copies of each closed loop, each with one decision replaced by its "
-                        "runner-up, for Python and C alike: shows the THD spread of the chaotic loop itself and "
-                        "compares ensemble means (default 0)")
+    p.add_argument("--thd-windows", type=int, metavar="N",
+                   help="THD compared = mean of N consecutive 2-cycle windows from 0.07 s (default 20, i.e. "
+                        "runs of 0.87 s at 50 Hz; with --t-end: as many as fit). FS-MPC's loop is chaotic, a "
+                        "single window's THD scatters by 4-15 %% from window to window")
     p.add_argument("--plot", metavar="FILE.png", help="overlay C and Python waveforms (one file per controller "
                                                       "and case: FILE-<controller>-<case>.png when several)")
     p.add_argument("--json", action="store_true", help="print the full report as JSON")

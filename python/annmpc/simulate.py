@@ -123,6 +123,16 @@ def cycle_grid(t, x, f1: float):
     return tu, np.interp(tu, t, x)
 
 
+def thd_windows(res: SimResult, *, thd_start: float = 0.07, windows: int = 1, cycles: int = 2,
+                fmax: float = 2000.0) -> list:
+    """``thd_percent`` of ``windows`` consecutive windows of ``cycles`` fundamental periods, the
+    first starting at ``thd_start`` (windows = 1: the paper's single powergui window)."""
+    from . import metrics
+    p = res.params
+    tu, va = cycle_grid(res.t_fine, res.vc_fine.real, p.f)
+    return [metrics.thd_percent(tu, va, p.f, thd_start + w * cycles / p.f, cycles, fmax) for w in range(windows)]
+
+
 def summary(res: SimResult, *, thd_start: float = 0.07, cycles: int = 2, fmax: float = 2000.0) -> dict:
     """The headline numbers of a run (metrics as DESIGN.md defines them)."""
     from . import metrics

@@ -17,6 +17,15 @@ What MATLAB's ``patternnet(H, 'trainscg')`` does, and what we do:
     1000 epochs, stop after 6 consecutive validation failures (an epoch whose validation
     performance is worse than the best so far; an equal one neither counts nor resets), keep the
     weights of the best validation epoch;
+  * one addition to MATLAB, on by default (``precondition="whiten"``): the optimiser sees the
+    mapminmax inputs PCA-whitened (zero mean, identity covariance on the training split; LeCun,
+    Bottou, Orr, Mueller, "Efficient BackProp", 1998, sec. 4.3: shift, decorrelate, equalise the
+    covariances), and the whitening is folded into W1 and b1 afterwards, so model.json holds the
+    paper's network on min-max inputs, the same function class, nothing new to run on the DSP.
+    Why: the expert's decision turns on small differences of large, strongly correlated inputs
+    (vref - vc, a capacitor current): the input covariance eigenvalues span 4.5 decades on the
+    paper's data, and gradient methods crawl along those directions. Nguyen-Widrow then
+    initialises the layer on the whitened inputs. ``precondition="none"`` is MATLAB's behaviour;
   * float64 throughout (MATLAB computes in double); torch's thread count is set (default 1) and
     recorded, since the partition of the reductions, hence the last bits, depend on it; for a
     given seed and thread count the result is reproducible. One thread is also the fastest
@@ -26,11 +35,15 @@ Alternatives: ``adam`` (shuffled minibatches of ``batch_size``, one epoch = one 
 Generator seeded with ``[seed, 2]``) and ``lbfgs`` (full batch, up to 20 iterations per epoch).
 The loss and gradient are hand-written (see :class:`_Net`) and checked against autograd.
 
-Measured on the paper's 70 published samples (seed 0): these defaults stop at epoch ~580-1000 with
-test accuracy 0.69-0.70, the paper's figure (it reports 0.693 and a best validation error of
-0.111 at epoch 747). Train, validation and test accuracy stay within 0.5 % of each other: the
-limit is how fast SCG converges, not overfitting. Without early stopping SCG first reaches 0.725
-test accuracy after ~6800 epochs (0.7295 at 12000).
+Measured on the paper's 70 published samples (H = 15, full trainscg defaults, 2026-12-13):
+  * ``precondition="none"`` (MATLAB): validation stop at epoch 585, test accuracy 0.6915, the
+    paper's figure (it reports 0.693 and a best validation error of 0.111 at epoch 747). Train,
+    validation and test accuracy stay within 0.5 % of each other: the limit is how fast SCG
+    converges, not overfitting; without early stopping it first reaches 0.725 after ~6800 epochs.
+    A convex linear softmax on the same inputs, solved to convergence, scores 0.687: the network
+    sits at the linear solution and the nonlinear part is what SCG is slow to find.
+  * ``"whiten"`` (default): validation stop at epoch 305-494, test accuracy 0.7415 / 0.7508 /
+    0.7483 / 0.7488 for seeds 0-3, in 17-26 s instead of 30 s.
 
 Final metrics are computed by the exported :class:`ann.ANNModel` (numpy float64), i.e. by the
 artifact the controller runs, not by the torch graph.
@@ -50,6 +63,7 @@ from .config import ConfigError
 from .vectors import N_VECTORS
 
 OPTIMIZERS = ("scg", "adam", "lbfgs")
+PRECONDITIONERS = ("whiten", "none")
 SPLIT = (0.70, 0.15, 0.15)
 DEFAULT_LR = {"adam": 1e-2, "lbfgs": 1.0}
 LBFGS_ITERS = 20
@@ -69,6 +83,7 @@ class TrainConfig:
     batch_size: int = 512         # adam only: minibatches per epoch = ceil(N_train / batch_size)
     seed: int = 0
     threads: int = 1
+    precondition: str = "whiten"  # or "none" (MATLAB: SCG directly on the mapminmax inputs)
 
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
@@ -92,12 +107,16 @@ class TrainConfig:
             raise ConfigError(f"batch size must be 1..{CHUNK}, got {self.batch_size!r}")
         if not (isinstance(self.threads, int) and 1 <= self.threads <= 256):
             raise ConfigError(f"threads must be 1..256, got {self.threads!r}")
+        if self.precondition not in PRECONDITIONERS:
+            raise ConfigError(f"precondition must be one of {', '.join(PRECONDITIONERS)}, "
+                              f"got {self.precondition!r}")
 
     def optimizer_settings(self) -> dict:
         if self.optimizer == "scg":
             return {"name": "scg", "sigma": self.sigma, "lambda": self.lambda_, "min_grad": self.min_grad,
-                    "epochs": self.epochs, "max_fail": self.max_fail, "batch": "full"}
-        return {"name": self.optimizer, "lr": self.lr or DEFAULT_LR[self.optimizer], "min_grad": self.min_grad,
+                    "epochs": self.epochs, "max_fail": self.max_fail, "batch": "full",
+                    "precondition": self.precondition}
+        return {"name": self.optimizer, "precondition": self.precondition, "lr": self.lr or DEFAULT_LR[self.optimizer], "min_grad": self.min_grad,
                 "epochs": self.epochs, "max_fail": self.max_fail,
                 "batch": self.batch_size if self.optimizer == "adam" else "full",
                 **({"max_iter_per_epoch": LBFGS_ITERS, "history_size": 100, "line_search": "strong_wolfe"}
@@ -113,6 +132,32 @@ def split_indices(n: int, seed: int, fractions=SPLIT):
     n_va = max(1, int(round(fractions[1] * n)))
     n_va = min(n_va, n - n_tr - 1)
     return np.sort(perm[:n_tr]), np.sort(perm[n_tr:n_tr + n_va]), np.sort(perm[n_tr + n_va:])
+
+
+@dataclass(frozen=True)
+class Whitening:
+    """z = (x - mean) @ T: PCA-whitened inputs (zero mean, identity covariance on the split it
+    was fitted on)."""
+    mean: np.ndarray        # (F,)
+    T: np.ndarray           # (F, r), r <= F (directions without variance are dropped)
+
+    def apply(self, X):
+        return (np.asarray(X, float) - self.mean) @ self.T
+
+    def fold(self, W1z, b1z):
+        """First-layer weights on z -> the same layer on x (a = W1 x + b1)."""
+        W1 = W1z @ self.T.T
+        return W1, b1z - W1 @ self.mean
+
+
+def whitening(X) -> Whitening:
+    X = np.asarray(X, float)
+    mean = X.mean(axis=0)
+    lam, V = np.linalg.eigh(np.cov(X - mean, rowvar=False).reshape(X.shape[1], X.shape[1]))
+    keep = lam > 1e-12 * max(float(lam.max()), 1e-300)
+    if not keep.any():
+        raise ConfigError("every input feature is constant on the training split; nothing to learn")
+    return Whitening(mean, V[:, keep] / np.sqrt(lam[keep]))
 
 
 def nguyen_widrow(rng: np.random.Generator, hidden: int, inputs: int, outputs: int = N_VECTORS):
@@ -193,13 +238,16 @@ def train(ds, cfg: TrainConfig = TrainConfig(), *, progress: bool = False, split
     tr, va, te = split if split is not None else split_indices(n, cfg.seed)
     x_min, x_max = X[tr].min(axis=0), X[tr].max(axis=0)
     gain, offset = minmax_gain_offset(x_min, x_max)
-    W1, b1, W2, b2 = nguyen_widrow(np.random.default_rng([cfg.seed, 1, cfg.hidden]), cfg.hidden, n_in)
+    Xs = X * gain + offset                  # the model's inputs (mapminmax)
+    pre = whitening(Xs[tr]) if cfg.precondition == "whiten" else None
+    Z = Xs if pre is None else pre.apply(Xs)
+    W1, b1, W2, b2 = nguyen_widrow(np.random.default_rng([cfg.seed, 1, cfg.hidden]), cfg.hidden, Z.shape[1])
 
     old_threads = torch.get_num_threads()
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     try:
-        net = _Net(X * gain + offset, y, tr, va, te, (W1, b1, W2, b2))
+        net = _Net(Z, y, tr, va, te, (W1, b1, W2, b2))
         opt = _make_optimizer(cfg, net.params)
         hist = {f"{p}_{m}": [] for p in ("train", "val", "test") for m in ("loss", "acc")}
 
@@ -251,6 +299,8 @@ def train(ds, cfg: TrainConfig = TrainConfig(), *, progress: bool = False, split
             if bar is not None:
                 bar.close()
         W = [b.numpy().copy() for b in best]
+        if pre is not None:
+            W[0], W[1] = pre.fold(W[0], W[1])
     finally:
         torch.set_num_threads(old_threads)
 
@@ -446,7 +496,9 @@ def _grad_norm(opt, params) -> float:
 def _meta(ds, cfg: TrainConfig, metrics: dict, grid=None) -> dict:
     training = {"optimizer": cfg.optimizer_settings(), "hidden": cfg.hidden,
                 "loss": "softmax cross-entropy (SCG minimises MATLAB's crossentropy = per-sample / 7)",
-                "init": "nguyen-widrow (MATLAB initnw; softmax layer uniform [-1, 1])",
+                "init": "nguyen-widrow (MATLAB initnw; softmax layer uniform [-1, 1])"
+                        + (" on the whitened inputs" if cfg.precondition == "whiten" else ""),
+                "precondition": cfg.precondition,
                 "scaling_fit": "training split", "split": list(SPLIT), "dtype": "float64",
                 "threads": cfg.threads, "metrics": metrics}
     if grid is not None:
