@@ -63,6 +63,12 @@ def print_table(report: dict, out=sys.stdout) -> None:
               f"{len(a['thd_fixed_within_10pct']) - len(miss)}/{len(a['thd_fixed_within_10pct'])}"
               + (f" (outside: {', '.join(_short(m) for m in miss)})" if miss else ""), file=out)
     W = sorted({r["thd_windows"] for r in rows})
+    first = a.get("thd_fixed_first_window_within_10pct") or {}
+    if first and W != [1]:
+        sd = [r["thd_window_rel_sd_python"] for r in rows if math.isfinite(r["thd_window_rel_sd_python"])]
+        print(f"  (the first window alone, the paper's 2-cycle THD: {sum(first.values())}/{len(first)} within 10 %"
+              + (f"; the windows of one Python run scatter by {100 * min(sd):.0f}-{100 * max(sd):.0f} % sd" if sd else "")
+              + ")", file=out)
     if W:
         print(f"THD = mean of {'/'.join(map(str, W))} consecutive 2-cycle windows from {report['thd_start_s']:g} s "
               f"(steady state; +-2se: the sampling error of dTHD from the window-to-window scatter)", file=out)

@@ -995,6 +995,10 @@ def acceptance(rows: list) -> dict:
         "fixed_bit_exact": all(r.get("bit_exact", False) for r in q) if q else None,
         "fixed_vs_float_min": min((r["agree_float"] for r in q), default=None),
         "thd_fixed_within_10pct": {f"{r['controller']}@{r['case']}": bool(abs(r["thd_rel_diff"]) <= 0.10) for r in q},
+        # for information: the same test on the first window alone (one draw of a chaotic loop)
+        "thd_fixed_first_window_within_10pct": {
+            f"{r['controller']}@{r['case']}": bool(abs(_rel(r["thd_c_first_window"], r["thd_python_first_window"]))
+                                                   <= 0.10) for r in q},
     }
     out["float32_ok"] = (out["float32_agree"] is None or out["float32_agree"] >= 0.9999) and out["float32_unexplained"] == 0
     out["hard_failure"] = bool(out["float32_unexplained"] or (q and not out["fixed_bit_exact"]))
