@@ -23,7 +23,7 @@ What MATLAB's ``patternnet(H, 'trainscg')`` does, and what we do:
     covariances), and the whitening is folded into W1 and b1 afterwards, so model.json holds the
     paper's network on min-max inputs, the same function class, nothing new to run on the DSP.
     Why: the expert's decision turns on small differences of large, strongly correlated inputs
-    (vref - vc, a capacitor current): the input covariance eigenvalues span 4.5 decades on the
+    (vref - vc, a capacitor current): the input covariance eigenvalues span 4.4 decades on the
     paper's data, and gradient methods crawl along those directions. Nguyen-Widrow then
     initialises the layer on the whitened inputs. ``precondition="none"`` is MATLAB's behaviour;
   * float64 throughout (MATLAB computes in double); torch's thread count is set (default 1) and
