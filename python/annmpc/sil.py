@@ -68,7 +68,7 @@ from .cbuild import BuiltControllers, CController, build
 from .config import RL, ConfigError, SystemParams, describe_load, load_to_dict
 from .conditions import Condition, get_condition, parse_case_list
 from .mpc import FSMPC, MPCOptions
-from .simulate import SimResult, n_samples, run, summary
+from .simulate import SimResult, n_samples, run, switching_frequency_hz
 from .simulate import thd_windows as _thd_windows
 
 U32 = 2.0 ** -24                  # unit roundoff of float32 (round to nearest)
@@ -882,6 +882,11 @@ def windows_that_fit(params: SystemParams, t_end: float, thd_start: float, cycle
     return int(math.floor((t_end - thd_start) * params.f / cycles + 1e-9))
 
 
+def _f_sw(res: SimResult) -> float:
+    """``summary``'s average switching frequency, without the rest of the summary."""
+    return switching_frequency_hz(res.applied, res.t[-1] + res.params.Ts)
+
+
 def _thd_stats(v: list) -> dict:
     a = np.asarray(v, dtype=float)
     sd = float(a.std(ddof=1)) if len(a) > 1 else float("nan")
@@ -945,7 +950,7 @@ def run_sil(fw: Firmware, cases: list, controllers: list, *, t_end: float | None
         for kind in kinds:
             params = P[kind]
             r = run(params, case.load, python_reference(fw, kind, params, L_, C_), T, measure=adc, **sim_args)
-            base[kind] = (r, summary(r, thd_start=thd_start), _thd_stats(_thd_windows(r, thd_start=thd_start, windows=W)))
+            base[kind] = (r, _thd_stats(_thd_windows(r, thd_start=thd_start, windows=W)))
         for name in controllers:
             kind = fw.entry(name)["kind"]
             params = P[kind]
@@ -956,9 +961,8 @@ def run_sil(fw: Firmware, cases: list, controllers: list, *, t_end: float | None
                           float_reference=pair.float_reference, exact_reference=pair.exact_reference,
                           progress=tick)
             sim_c = lr.sim if apply == "c" else run(params, case.load, pair.c, T, measure=adc, **sim_args)
-            sc = summary(sim_c, thd_start=thd_start)
             tc = _thd_stats(_thd_windows(sim_c, thd_start=thd_start, windows=W))
-            r_py, s_py, tp = base[kind]
+            r_py, tp = base[kind]
             row = lr.to_dict()
             row.update({"case": case.name, "load": describe_load(case.load), "load_spec": load_to_dict(case.load),
                         "params": params.to_dict(), "t_end_s": T, "c_source": pair.c_source,
@@ -970,7 +974,7 @@ def run_sil(fw: Firmware, cases: list, controllers: list, *, t_end: float | None
                         "thd_window_rel_sd_python": tp["sd"] / tp["mean"] if tp["mean"] else float("nan"),
                         "thd_c_first_window": tc["first"], "thd_python_first_window": tp["first"],
                         "thd_c_windows": tc["windows"], "thd_python_windows": tp["windows"],
-                        "f_sw_c_Hz": sc["f_sw_avg_Hz"], "f_sw_python_Hz": s_py["f_sw_avg_Hz"]})
+                        "f_sw_c_Hz": _f_sw(sim_c), "f_sw_python_Hz": _f_sw(r_py)})
             rows.append(row)
             if keep_sims:
                 sims[(name, case.name)] = (sim_c, r_py)
