@@ -6,9 +6,8 @@ import json
 from pathlib import Path
 
 from ..fileio import jsonable
-from .common import UsageError
+from .common import DEFAULT_FIRMWARE, UsageError
 
-DEFAULT_FIRMWARE = Path("firmware_c") / "generated"
 DEFAULT_OUT = Path("build") / "budget"
 
 
@@ -37,8 +36,8 @@ def register(sub) -> None:
 def cmd_budget(a) -> int:
     from ..fileio import write_json, write_text
     from ..report import budget
-    from ..report.budget_report import chart, check_mark, label, render_markdown
     from ..report import measured as meas
+    from ..report.budget_report import chart, check_mark, label, render_markdown
     from ..verify.cbuild import read_manifest
     if not (Path(a.firmware) / "manifest.json").is_file():
         raise UsageError(f"no manifest.json in {a.firmware} (run `make firmware` first, or pass --firmware DIR)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from ..errors import ConfigError
 from ..fileio import jsonable
@@ -12,6 +13,8 @@ from ..physics.loads import RECT_LS_DEFAULT, RECT_RS_DEFAULT, RL, OpenCircuit, R
 from ..physics.params import SystemParams
 from ..physics.units import parse_si
 
+DEFAULT_FIRMWARE = Path("firmware_c") / "generated"      # what `make firmware` writes and the checks read
+DEFAULT_CACHE = Path("build") / "cache"                   # datasets and models, by content key
 
 class UsageError(ConfigError):
     pass

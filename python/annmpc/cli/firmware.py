@@ -6,11 +6,9 @@ import hashlib
 from pathlib import Path
 
 from ..errors import ConfigError
-from .common import (UsageError, add_mpc_args, add_plant_args, int_in, mpc_options_from_args, plant_from_args,
-                     print_json, si_arg)
+from .common import (DEFAULT_CACHE, DEFAULT_FIRMWARE, UsageError, add_mpc_args, add_plant_args, int_in,
+                     mpc_options_from_args, plant_from_args, print_json, si_arg)
 
-DEFAULT_OUT = Path("firmware_c") / "generated"
-DEFAULT_CACHE = Path("build") / "cache"
 PAPER_MARGIN = 2.0           # fixed-point ANN: declared input range = training range x margin
 HARDWARE_MARGIN = 1.5
 
@@ -133,7 +131,7 @@ def register(sub) -> None:
     p.add_argument("--features", choices=("expert", "full"),
                    help="hardware profile: network inputs, expert (default: what the expert's decision depends "
                         "on, 13 inputs) or full (the 8 measurements, the previous 8, the applied vector: 19)")
-    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
+    p.add_argument("--out", type=Path, default=DEFAULT_FIRMWARE, help=f"output folder (default {DEFAULT_FIRMWARE})")
     p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"dataset/model cache (default {DEFAULT_CACHE})")
     p.add_argument("--hidden", type=int_in(1, 1024),
                    help="hidden units of the network trained here (default 15 paper; hardware 8 / 12 / 24 at "

@@ -6,7 +6,7 @@ import time
 from pathlib import Path
 
 from .. import __version__
-from .common import UsageError, int_in, print_json
+from .common import DEFAULT_CACHE, UsageError, int_in, print_json
 
 DEFAULT_OUT = Path("build") / "reproduce"
 
@@ -125,7 +125,7 @@ def register(sub) -> None:
     p.add_argument("--figures", default="S1,S20,S33,S49", help="cases to draw waveforms of (default S1,S20,S33,S49)")
     p.add_argument("--t-end", type=float, default=0.14, help="simulated time per case [s] (default 0.14)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
-    p.add_argument("--cache", type=Path, default=Path("build") / "cache", help="dataset/model cache")
+    p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"dataset/model cache (default {DEFAULT_CACHE})")
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
     _add_engine_args(p)
     p.set_defaults(func=cmd_reproduce)

@@ -8,9 +8,7 @@ import sys
 from pathlib import Path
 
 from ..errors import ConfigError
-from .common import UsageError, add_pil_link_args, check_pil_link_args, print_json
-
-DEFAULT_FIRMWARE = Path("firmware_c") / "generated"
+from .common import DEFAULT_FIRMWARE, UsageError, add_pil_link_args, check_pil_link_args, print_json
 
 
 def _targets(text: str) -> list:

@@ -9,9 +9,7 @@ from pathlib import Path
 
 from ..errors import ConfigError
 from ..fileio import jsonable
-from .common import UsageError, add_pil_link_args, check_pil_link_args, int_in, print_json, si_arg
-
-DEFAULT_FIRMWARE = Path("firmware_c") / "generated"
+from .common import DEFAULT_FIRMWARE, UsageError, add_pil_link_args, check_pil_link_args, int_in, print_json, si_arg
 
 
 def _pct(v, digits: int = 3) -> str:

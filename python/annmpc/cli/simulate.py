@@ -9,8 +9,16 @@ import time
 
 from ..fileio import jsonable
 from ..physics.loads import describe_load, load_to_dict
-from .common import (UsageError, add_mpc_args, add_plant_args, int_in, mpc_options_from_args, plant_from_args,
-                     print_json, si_arg)
+from .common import (
+    UsageError,
+    add_mpc_args,
+    add_plant_args,
+    int_in,
+    mpc_options_from_args,
+    plant_from_args,
+    print_json,
+    si_arg,
+)
 
 
 def cmd_simulate(a) -> int:

@@ -254,7 +254,7 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0)
     # accumulator, so that every layer gets there with a plain right shift (no saturation).
     qz = min([qz] + [L["qa"] for L in layers if L["act"] in ("tanh", "logsig")])
     for L in layers:
-        if L["act"] in ("tanh", "logsig"):
+        if L["act"] in ("tanh", "logsig"):       # >= 0 by the choice of qz: a plain right shift
             L["sz"] = int(L["qa"] - qz + (1 if L["act"] == "logsig" else 0))   # logsig: tanh(z / 2)
     if qz < TANH_STEP_LOG2 + 1:
         raise ValueError(f"a tanh layer's sums need Q{qz}: too coarse for the table (the weights or "
@@ -364,7 +364,7 @@ def fixed_ops(ctx: dict) -> dict:
             run(r, call_return=1, i32_load=1, ptr_load=1, i32_mov=3, rpt_setup=1, i32_add=2)  # _asm + bias
             run(r * n, q32_qmacl=1)                                               # RPT || QMACL
         if L["act"] in ("tanh", "logsig"):
-            run(r, i32_shift=1, i32_sat=1 if L["sz"] < 0 else 0, i32_store=1)     # into the table's Q, store
+            run(r, i32_shift=1, i32_store=1)                                      # >> into the table's Q, store
             run(r, i32_sat=1, i32_add=4, i32_shift=3 if w16 else 2, table_lookup=1, i32_load=1, i32_cmp=1,
                 **({"q16_mac": 1} if w16 else {"q32_mul": 1}))                   # table_tanh
             if L["act"] == "logsig":

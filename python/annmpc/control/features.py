@@ -117,7 +117,12 @@ class FeatureState:
     def __init__(self, features, dtype=float, one=1.0):
         self.features = tuple(features)
         self.dtype, self.one = dtype, one
+        self._sources = [source(f) for f in self.features]      # looked up once, not every step
         self.reset()
+
+    @property
+    def needs_applied(self) -> bool:
+        return needs_applied(self.features)
 
     def reset(self) -> None:
         self.prev = np.zeros(8, dtype=self.dtype)
@@ -127,8 +132,7 @@ class FeatureState:
         """The network inputs for this sample's measurements (does not advance the state)."""
         x8 = np.asarray(x8, dtype=self.dtype)[:8]
         out = np.empty(len(self.features), dtype=self.dtype)
-        for j, f in enumerate(self.features):
-            kind, i = source(f)
+        for j, (kind, i) in enumerate(self._sources):
             out[j] = x8[i] if kind == "in" else (self.prev[i] if kind == "prev"
                                                  else SWITCH_TABLE[self.applied, i] * self.one)
         return out

@@ -229,5 +229,6 @@ def read_genfunction(path) -> MatlabNet:
     except OSError as e:
         raise ConfigError(f"cannot read {path}: {e.strerror}") from None
     net = parse(data.decode("latin-1"), path.name)
-    net.source = {**file_info(path, "matlab-genfunction"), **{k: v for k, v in net.source.items() if k != "format"}}
+    net.source = {**file_info(path.name, data, "matlab-genfunction"),
+                  **{k: v for k, v in net.source.items() if k != "format"}}
     return net

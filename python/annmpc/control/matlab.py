@@ -242,9 +242,9 @@ def to_model(net: MatlabNet, *, features=None, classes=None, rotation: str | Non
                     y_min=ymin, y_max=ymax).check(where)
 
 
-def file_info(path: Path, fmt: str) -> dict:
-    data = path.read_bytes()
-    return {"format": fmt, "file": path.name, "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
+def file_info(name: str, data: bytes, fmt: str) -> dict:
+    """Where a network came from: its file's name, format, size and SHA-256 (of the bytes read)."""
+    return {"format": fmt, "file": name, "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
 
 
 # ------------------------------------------------------------------ MATLAB's formulas (the check)
@@ -378,4 +378,4 @@ def read_mat(path) -> MatlabNet:
     n_raw = int(_mat_num(d, "x1_xrows", where).item()) if "x1_xrows" in d else None
     return MatlabNet(layers, chain("x1", {"removeconstantrows": "keep", "mapminmax": "xoffset"}),
                      chain("y1", {"removeconstantrows": "keep", "mapminmax": "xoffset"}), n_raw,
-                     file_info(path, "matlab-mat"))
+                     file_info(path.name, path.read_bytes(), "matlab-mat"))

@@ -213,6 +213,11 @@ class FSMPC:
         self.applied = u
         return u
 
+    def sync(self, u: int) -> None:
+        """The vector really applied, when another controller chose it (a SIL run): delay
+        compensation and the switching term start from it."""
+        self.applied = int(u)
+
 
 def label_features(features: np.ndarray, params: SystemParams,
                    options: MPCOptions = MPCOptions(), applied=None) -> np.ndarray:

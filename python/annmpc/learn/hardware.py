@@ -199,21 +199,31 @@ def _ann(model):
     return ANNController(model)
 
 
-def train_hardware(spec: HardwareSpec, *, workers: int = 2, progress: bool = False, log=None, dataset=None):
+def expert_dataset(spec: HardwareSpec, *, workers: int = 2, progress: bool = False):
+    """The expert's closed-loop trajectories over the envelope, with every feature a hardware
+    network can take (FEATURE_SETS["full"]: any feature set selects from it, so one cached dataset
+    serves them all)."""
+    from ..learn.dataset import build_dataset
+    return build_dataset(envelope(spec), features=FEATURE_SETS["full"], options=spec.expert(), workers=workers,
+                         progress=progress)
+
+
+def train_hardware(spec: HardwareSpec, *, workers: int = 2, progress: bool = False, log=None, dataset=None,
+                   dataset_s: float | None = None):
     """Expert data over the envelope, then ``spec.dagger_rounds`` DAgger rounds; returns
     (ANNModel with its profile, expert, plant and provenance in place, report dict). ``dataset``:
-    the expert's dataset if already built (the pipeline caches it)."""
-    from ..learn.dataset import Dataset, build_dataset
+    the expert's dataset (:func:`expert_dataset`) if already built, with the time it took in
+    ``dataset_s`` (the pipeline caches it)."""
+    from ..learn.dataset import Dataset
     from ..learn.train import TrainConfig, evaluate, train
     say = log or (lambda msg: None)
     t0 = time.perf_counter()
     conds = envelope(spec)
     if dataset is None:
-        dataset = build_dataset(conds, features=feat.HARDWARE_19, options=spec.expert(), workers=workers,
-                                progress=progress)
-    dataset = dataset.select(spec.feature_names)
-    expert_ds = dataset
-    t_data = time.perf_counter() - t0
+        dataset = expert_dataset(spec, workers=workers, progress=progress)
+        dataset_s = time.perf_counter() - t0
+    expert_ds = dataset.select(spec.feature_names)
+    t_data = dataset_s
     tr_c, va_c, te_c = split_conditions(len(conds), spec.seed)
     cfg = TrainConfig(hidden=spec.hidden, seed=spec.seed)
     rounds = []

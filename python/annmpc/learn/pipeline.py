@@ -74,8 +74,7 @@ def ensure_hardware_model(cache: Path, spec, *, quiet: bool = False, workers: in
     """The hardware profile's network for ``spec`` (learn.hardware): expert data and model cached
     by content key; returns (model path, report)."""
     from .dataset import load_dataset
-    from ..control import features as feat
-    from .hardware import envelope, train_hardware
+    from .hardware import envelope, expert_dataset, train_hardware
     dkey, mkey = hardware_keys(spec)
     cache = Path(cache)
     mpath = cache / f"hardware-h{spec.horizon}-{mkey}.json"
@@ -85,26 +84,18 @@ def ensure_hardware_model(cache: Path, spec, *, quiet: bool = False, workers: in
         rep = json.loads(mpath.read_text(encoding="utf-8")).get("hardware", {})
         rounds = rep.get("rounds") or [{}]
         return mpath, {"test_accuracy": rounds[-1].get("test_accuracy"), "rounds": rounds, "cached": True}
-    ds = None
-    t_data = time.perf_counter()
+    t0 = time.perf_counter()
     if dpath.is_file():
         ds = load_dataset(dpath)
         log(f"dataset: cached {dpath} ({len(ds.y)} samples)", quiet)
     else:
-        from .dataset import build_dataset
-        conds = envelope(spec)
-        log(f"dataset: the delay-compensated FS-MPC (horizon {spec.horizon}) over {len(conds)} runs of the "
-            f"plant's envelope ...", quiet)
-        t0 = time.perf_counter()
-        ds = build_dataset(conds, features=feat.HARDWARE_19, options=spec.expert(), workers=workers,
-                           progress=not quiet and sys.stderr.isatty())
+        log(f"dataset: the delay-compensated FS-MPC (horizon {spec.horizon}) over {len(envelope(spec))} runs of "
+            f"the plant's envelope ...", quiet)
+        ds = expert_dataset(spec, workers=workers, progress=not quiet and sys.stderr.isatty())
         ds.save(dpath)
         log(f"dataset: {len(ds.y)} samples in {time.perf_counter() - t0:.1f} s -> {dpath}", quiet)
-    t_data = time.perf_counter() - t_data
     model, report = train_hardware(spec, workers=workers, progress=not quiet and sys.stderr.isatty(),
-                                   log=lambda m: log(m, quiet), dataset=ds)
-    report["dataset_s"] = t_data                  # building (or loading) the expert's data
-    model.meta["hardware"]["dataset_s"] = t_data
+                                   log=lambda m: log(m, quiet), dataset=ds, dataset_s=time.perf_counter() - t0)
     model.meta["dataset"] = {"sha256": ds.sha256, "path": str(dpath), "samples": int(ds.n_samples)}
     model.save(mpath)
     log(f"model: {model.shape_text}, test accuracy {report['test_accuracy']:.4f} -> {mpath}", quiet)

@@ -110,10 +110,8 @@ def segments_for(rec: dict, params: SystemParams, input_range, steps: int = STEP
 def _evaluate(ref, X, XI):
     """(decisions, debug) of ``ref`` stepped from reset over X (XI: the integers, fixed point):
     the lockstep's own side mechanism, batch-evaluated where the reference can."""
-    from ..control import features as feat
-    feats = getattr(ref, "features", None) or getattr(getattr(ref, "model", None), "features", ())
     # a network fed its own previous decision must run step by step (the batch needs the sequence)
-    side = _Side(ref, "ref", deferred=not feat.needs_applied(feats))
+    side = _Side(ref, "ref", deferred=not getattr(getattr(ref, "state", None), "needs_applied", False))
     side.reset()
     if not side.deferred:
         for k in range(len(X)):

@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..control import features as feat
-from ..control.mpc import FSMPC
 from ..errors import ConfigError
 from ..physics.params import SystemParams
 from ..physics.simulate import SimResult, run
@@ -57,11 +56,9 @@ class _Side:
         return u
 
     def sync(self, u: int) -> None:
-        """Make a Python side remember the vector actually applied (delay compensation and the
-        switching term start from it)."""
-        if isinstance(self.obj, FSMPC):
-            self.obj.applied = int(u)
-        elif hasattr(self.obj, "sync"):
+        """Tell a side the vector actually applied (delay compensation, the switching term and a
+        network's applied-vector input start from it)."""
+        if hasattr(self.obj, "sync"):
             self.obj.sync(u)
 
     def finish(self, X: np.ndarray, XI: np.ndarray | None, applied: np.ndarray):
