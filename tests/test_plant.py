@@ -156,3 +156,44 @@ def test_load_step_switches_the_load_and_keeps_the_filter_state():
         i_f, v_c, i_o = lp.measure()
         assert np.allclose([i_f.real, i_f.imag, v_c.real, v_c.imag, i_o.real, i_o.imag], b.inputs[j, :6])
         lp.advance(V[b.applied[j]])
+
+
+def test_expm_is_scipys_bit_for_bit(monkeypatch):
+    """The exponential that skips the scipy.linalg import gives scipy.linalg.expm's exact bits on
+    every matrix the plants and the MPC discretise, on random ones over a wide range of norms
+    (every Pade order and scaling), and on the triangular/diagonal cases it hands to scipy."""
+    import scipy.linalg
+
+    from annmpc.physics import discrete
+    seen = []
+    real = discrete.expm
+    monkeypatch.setattr(discrete, "expm", lambda a: seen.append(np.array(a)) or real(a))
+    p = SystemParams()
+    for load in (OpenCircuit(), Resistive(10.0), RL(10.0, 10e-3), Rectifier(60.0, 470e-6)):
+        plant = make_plant(p, load)
+        for _ in range(40):                       # the rectifier discretises its modes lazily
+            plant.advance(voltage_vectors(p.Vdc)[1])
+    FSMPC(p)
+    assert len(seen) >= 5
+    rng = np.random.default_rng(7)
+    seen += [rng.standard_normal((n, n)) * scale for n in range(2, 7)
+             for scale in (1e-4, 1e-2, 0.3, 1.0, 3.0, 30.0) for _ in range(3)]
+    seen += [np.triu(rng.standard_normal((4, 4))), np.diag([1.0, -2.0, 3.0]), np.array([[0.5]])]
+    for a in seen:
+        assert np.array_equal(real(a), scipy.linalg.expm(a)), a
+
+
+def test_the_plant_does_not_import_scipy_linalg():
+    """What keeps `annmpc simulate` quick: building and running a plant leaves the 0.2 s
+    scipy.linalg package unimported (a behaviour check, not a timing)."""
+    import subprocess
+    import sys
+    code = ("import sys\n"
+            "from annmpc.physics.params import SystemParams\n"
+            "from annmpc.physics.loads import Resistive\n"
+            "from annmpc.physics.plant import make_plant\n"
+            "from annmpc.control.mpc import FSMPC\n"
+            "pl = make_plant(SystemParams(), Resistive(10.0)); FSMPC(SystemParams()); pl.advance(100.0)\n"
+            "print('scipy.linalg' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

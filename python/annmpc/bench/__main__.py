@@ -77,7 +77,8 @@ def bench_startup() -> dict:
                                 "before_layout_ratio": sim_ratio0, "goal_ratio": sim_ratio0 / 2,
                                 "met": sim_ratio <= sim_ratio0 / 2,
                                 "scipy_linalg_import_s": t_sci,
-                                "note": "the exact ZOH needs scipy.linalg.expm; its import is part of the run"},
+                                "note": ("scipy.linalg's package import (scipy_linalg_import_s) is not part of the "
+                                         "run: physics.discrete loads only scipy's expm kernel")},
     }
 
 
