@@ -145,6 +145,27 @@ def test_tanh_table_error_is_small_and_reported():
     assert 1e-6 < err < 1.5e-4
 
 
+def test_tanh_lines_are_the_chords_and_the_float32_table_is_monotone_and_odd():
+    """Segment i's line c + m u passes through tanh(i / 32) and tanh((i + 1) / 32), so the table
+    is the linear interpolation it replaces; the last row is the clamp (tanh(8), slope 0). In
+    float32 (the C's arithmetic) the table tanh is odd, nondecreasing up to one rounding where
+    two segments meet (c and m are rounded separately: a step back of at most 1 ulp of 1.0 near
+    saturation) and within the reported error of tanh on a grid that crosses every boundary."""
+    lines = ann_gen.tanh_lines_float()
+    n = ann_gen.TANH_SEGMENTS
+    i = np.arange(n)
+    assert lines.shape == (n + 1, 2)
+    assert np.allclose(lines[:n, 0] + lines[:n, 1] * i, np.tanh(i / 32), rtol=0, atol=1e-15)
+    assert np.allclose(lines[:n, 0] + lines[:n, 1] * (i + 1), np.tanh((i + 1) / 32), rtol=0, atol=1e-15)
+    assert lines[n, 1] == 0 and lines[n, 0] == np.tanh(8.0)
+    z = np.linspace(-9, 9, 2_000_001).astype(np.float32)
+    y = ann_gen.tanh_interp_float(z, np.float32)
+    assert y.dtype == np.float32
+    assert np.min(np.diff(y)) >= -np.finfo(np.float32).eps
+    assert np.array_equal(ann_gen.tanh_interp_float(-z, np.float32), -y)
+    assert np.max(np.abs(y - np.tanh(z.astype(np.float64)))) < ann_gen.tanh_table_error() + 1e-6
+
+
 def _recorded_inputs(n=100_000):
     """Closed-loop inputs of FS-MPC on a few operating points, plus random spread around them."""
     xs = []

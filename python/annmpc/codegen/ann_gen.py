@@ -8,7 +8,9 @@ contiguously and padded with zeros to an even length, activation vectors zero-pa
 Variants
   * ``float32``: scaling folded into layer 1 (W1' = W1 diag(g), b1' = b1 + W1 o, exactly
     equivalent), tanh by a uniform table with linear interpolation (default; the F28335 has no
-    TMU and libm tanhf costs hundreds of cycles) or libm ``tanhf``; logsig(z) = (1 + tanh(z/2))/2.
+    TMU and libm tanhf costs hundreds of cycles), each segment stored as its line c + m u and the
+    layers feeding it scaled by the table's 32 steps per unit (exact), or libm ``tanhf``;
+    logsig(z) = (1 + tanh(z/2))/2.
   * ``q32``: 32-bit weights and activations; each product contributes its upper 32 bits
     (floor(w x / 2^32), the C28x QMACL), so the weights of a column get the Q that lands the
     product in the accumulator's Q; 32-bit accumulation.
@@ -60,6 +62,15 @@ def tanh_table_float() -> np.ndarray:
     return np.append(t, t[-1])
 
 
+def tanh_lines_float() -> np.ndarray:
+    """The float table as lines: row i = (c_i, m_i) with tanh ~ c_i + m_i u on segment i of u =
+    |z| 32 in [i, i + 1]: the chord through tanh(i / 32) and tanh((i + 1) / 32), so the
+    interpolation needs no fraction (u - i). Row TANH_SEGMENTS = (tanh(8), 0): the clamp."""
+    t = tanh_table_float()[:TANH_SEGMENTS + 1]
+    m = np.append(np.diff(t), 0.0)
+    return np.stack([t - np.arange(TANH_SEGMENTS + 1) * m, m], axis=1)
+
+
 def tanh_table_error() -> float:
     """Max |table tanh - tanh| over [0, TANH_RANGE] and beyond (dense check), float64."""
     x = np.linspace(0, TANH_RANGE + 1, 400001)
@@ -68,14 +79,14 @@ def tanh_table_error() -> float:
 
 def tanh_interp_float(z, dtype=np.float64):
     """The float table tanh, exactly as the C does it (in ``dtype``): u = min(|z| 32, 256)
-    (NaN -> 256), i = trunc(u), linear interpolation between table entries i and i + 1."""
+    (NaN -> 256; the C gets u = |z'| from weights scaled by 32, which is the same number),
+    i = trunc(u), y = c_i + m_i u."""
     z = np.asarray(z, dtype=dtype)
-    tab = tanh_table_float().astype(dtype)
+    lines = tanh_lines_float().astype(dtype)
     u = np.abs(z) * dtype(2 ** TANH_STEP_LOG2)
     u = np.where(u < TANH_SEGMENTS, u, dtype(TANH_SEGMENTS))
     idx = u.astype(np.int64)
-    frac = (u - idx.astype(dtype)).astype(dtype)
-    y = tab[idx] + frac * (tab[idx + 1] - tab[idx])
+    y = lines[idx, 0] + u * lines[idx, 1]
     return np.where(z < 0, -y, y).astype(dtype)
 
 
@@ -119,12 +130,16 @@ def float_context(model: ANNModel, prefix: str, tanh: str = "table") -> dict:
     layers = []
     for k, (W, b, act) in enumerate(folded_layers(model), start=1):
         L = _layer_frame(k, len(model.layers), W.shape[0], W.shape[1], act)
-        L["w"] = [[c_float(v) for v in row] for row in _pad_rows(W)]
-        L["b"] = [c_float(v) for v in b]
+        # the table works in steps of 1/32: a layer feeding it gets its weights scaled by 32
+        # (logsig's tanh(z / 2): by 16), a power of two, so its sums are exactly 32 z
+        L["scale"] = (2 ** TANH_STEP_LOG2 // (2 if act == "logsig" else 1)
+                      if tanh == "table" and act in ("tanh", "logsig") else 1)
+        L["w"] = [[c_float(v) for v in row] for row in _pad_rows(W) * L["scale"]]
+        L["b"] = [c_float(v) for v in b * L["scale"]]
         layers.append(L)
     ctx.update({"tanh": tanh, "layers": layers,
-                "tanh_table": [c_float(v) for v in tanh_table_float()],
-                "tanh_scale": c_float(2 ** TANH_STEP_LOG2), "tanh_max_error": tanh_table_error()})
+                "tanh_lines": [f"{{ {c_float(c)}, {c_float(m)} }}" for c, m in tanh_lines_float()],
+                "tanh_steps": 2 ** TANH_STEP_LOG2, "tanh_max_error": tanh_table_error()})
     ctx["ops"] = float_ops(ctx)
     return ctx
 
@@ -168,16 +183,19 @@ def float_ops(ctx: dict) -> dict:
         run(L["rows"], f32_store=1)
         if L["act"] in ("tanh", "logsig"):
             if ctx["tanh"] == "table":
-                run(L["rows"], f32_abs=2, f32_mul=1, f32_cmp=2, f32_f2i=1, f32_i2f=1, f32_add=2,
-                    table_lookup=1, f32_load=1, f32_mac=1)                      # table_tanh (branch-free)
+                run(L["rows"], f32_abs=2, f32_cmp=2, f32_f2i=1, table_lookup=1, f32_load=1,
+                    f32_mac=1)                                                   # table_tanh (branch-free)
+                if L["act"] == "logsig":
+                    run(L["rows"], f32_mul=1, f32_add=1)                         # 0.5 + 0.5 tanh
             else:
                 run(L["rows"], f32_tanh_libm=1)
-            if L["act"] == "logsig":
-                run(L["rows"], f32_mul=2, f32_add=1)                             # 0.5 + 0.5 tanh(z / 2)
+                if L["act"] == "logsig":
+                    run(L["rows"], f32_mul=2, f32_add=1)                         # 0.5 + 0.5 tanh(z / 2)
         if not L["last"] and L["rows_pad"] > L["rows"]:
             run(1, f32_store=1)                                                  # zero padding
-    run(1, f32_load=1)
-    run(N_CLASSES - 1, f32_load=1, f32_cmp=1, branch_taken=1)                    # argmax (unrolled)
+    run(1, f32_load=1, f32_mov=1)
+    run(N_CLASSES - 1, f32_load=1, f32_cmp=1, f32_mov=2)                         # argmax (branch-free)
+    run(1, f32_f2i=1)
     return {k: v for k, v in ops.items() if v}
 
 

@@ -201,6 +201,7 @@ def fixed_context(p: SystemParams, opts: MPCOptions, prefix: str, *, v_range=Non
         qi, qv, bi, bv = Q["if1"], Q["vc1"], B["if1"], B["vc1"]
     # one prediction stage per level of the search tree, each from its parent's formats; the
     # target of level 1 is vref(k) (or vref(k+2), delay compensation), then one rotation per level
+    prev_tg = None                     # the parent level's target key (set at the end of each level)
     for lv in ctx["levels"]:
         n = lv["n"]
         sfx = "p" if n == 1 else str(n)

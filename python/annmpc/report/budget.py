@@ -7,7 +7,7 @@ checked against the instrumented host build of :mod:`annmpc.verify.opcount`), th
 controllers' contexts (table sizes, Q formats, horizon).
 
 What an estimate is: sum over ops of count x cycles, on the worst-case path of the step (every
-table tanh interpolates; data-dependent branches are charged as taken), plus the ISR entry/exit.
+table tanh takes its one path; data-dependent branches are charged as taken), plus the ISR entry/exit.
 ``best`` = every op pipelined, ``worst`` = every op dependency-bound, ``mean`` = (best+worst)/2,
 the cost model's calibrated default. Code in RAM (zero-wait SARAM) or in flash (cycles divided
 by the flash speed factor for FPU / fixed-point code, plus the flash wait states of every const
@@ -161,8 +161,10 @@ def const_tables(ctx: dict) -> list:
             t += [(f"W{L['k']}", wt, L["rows"] * L["cols_pad"]), (f"B{L['k']}", "float" if f else "int32_t", L["rows"])]
         if ctx["needs_applied"]:
             t.append(("SWITCH_STATE", wt, 21))
-        if not f or ctx.get("tanh") == "table":
+        if not f:
             t.append(("TANH_TABLE", wt, seg))
+        elif ctx.get("tanh") == "table":
+            t.append(("TANH_LINE", wt, 2 * (seg - 1)))          # (c, m) per segment + the clamp row
         return t
     f32 = ctx["arithmetic"] == "float32"
     sw = [("SW_COST" if f32 else "SW_Q", "float" if f32 else "int32_t", 49)] if ctx.get("lambda_u") else []
@@ -305,9 +307,11 @@ ASSUMPTIONS = (
     "nothing here ran on a C28x.",
     "TI C2000 compiler, -O2 --float_support=fpu32 --fp_mode=relaxed; FPU32 single precision; static "
     "helpers (table_tanh, predict, cost) inlined; annmpc_qmpy32 mapped to the inline __qmpy32 intrinsic.",
-    "Worst-case path of the step: every data-dependent branch is charged as taken (the ANN has none "
-    "besides its argmax: its table tanh is branch-free, so the ANN step takes one path), counted loops "
-    "are BANZ/B loops (no RPTB), callee-saved register spills not counted.",
+    "Worst-case path of the step: every data-dependent branch is charged as taken (the float32 ANN has "
+    "none: its table tanh and its argmax are selects, so its step takes one path; the fixed-point ANN "
+    "branches only in its argmax), counted loops are BANZ/B loops (no RPTB), callee-saved register "
+    "spills not counted. Check in the listing that the float argmax is CMPF32 + conditional MOV32 "
+    "(no branch; otherwise add up to 7 cycles per logit).",
     "ANN dot products (annmpc_dense.h) as the C28x executes them repeated: RPT || MACF32 (float32) at "
     "f32_mac = [1, 2] cycles per tap, 2 being TI's measured FIR_f32 slope; RPT || DMAC (q16) at 1 cycle "
     "per two taps (FIR16 slope); RPT || QMACL (q32, annmpc_c28x_dot_q32.asm, one call per row) at 1 "
