@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from annmpc.codegen import ann_gen, mpc_gen
+from annmpc.codegen.qformat import qmpy32
 from annmpc.codegen.firmware import FirmwareOptions, contexts, generate
 from annmpc.control import features as feat
 from annmpc.control.mpc import FSMPC, MPCOptions
@@ -311,3 +312,22 @@ def test_corrupt_model_one_line_error(tmp_path, content, msg):
     p = run_cli("firmware", "--model", path, "--out", out, check=False)
     assert p.returncode == 2 and msg in p.stderr and len(p.stderr.strip().splitlines()) == 1
     assert not out.exists()
+
+
+@pytest.mark.parametrize("width", [16, 32])
+def test_fixed_tanh_lines_give_the_interpolation_bits(width):
+    """The fixed-point table as lines (c + (m a) >> shift) is bit for bit the interpolation
+    T[i] + ((T[i + 1] - T[i]) frac) >> shift it replaced, over the whole input range and beyond
+    (both clamp sides); c and m fit the table's type and m >= 0 (the q16 product is unsigned)."""
+    ctx = ann_gen.fixed_context(random_model(3), "x", width)
+    sh, zmax = ctx["tanh_shift"], int(ctx["z_max"])
+    t = np.asarray(ctx["tanh_int"], dtype=np.int64)
+    z = np.arange(-2 * zmax, 2 * zmax, 1 if width == 16 else 4099, dtype=np.int64)
+    a = np.minimum(np.abs(z), zmax)
+    i, frac = a >> sh, a & ((1 << sh) - 1)
+    d = t[i + 1] - t[i]
+    y = t[i] + (qmpy32(d, frac, sh) if width == 32 else (d * frac) >> sh)
+    assert np.array_equal(ann_gen._tanh_fixed(z, ctx), np.where(z < 0, -y, y))
+    lines = np.asarray(ctx["tanh_lines_int"])
+    assert lines.min() >= -2 ** (width - 1) and lines.max() < 2 ** (width - 1)
+    assert lines[:, 1].min() >= 0

@@ -282,7 +282,13 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0)
     ctx["qa_out"] = layers[-1]["qa"]
     tab = tanh_table_float()
     ctx["tanh_int"] = (np.minimum(to_fixed(tab, qh, 17), INT16_MAX) if width == 16 else to_fixed(tab, qh))
-    ctx["tanh_table"] = [c_int(v, bits) for v in ctx["tanh_int"]]
+    # the table as lines: segment i holds (c, m) = (T[i] - i m, T[i + 1] - T[i]), so that
+    # c + (m a) >> shift = T[i] + (m frac) >> shift exactly (a = i 2^shift + frac): the same bits
+    # as interpolating, without forming the fraction; m >= 0 (tanh increases)
+    t = np.asarray(ctx["tanh_int"], dtype=np.int64)
+    m = t[1:] - t[:-1]
+    ctx["tanh_lines_int"] = np.stack([t[:-1] - np.arange(len(m)) * m, m], axis=1)
+    ctx["tanh_lines"] = [f"{{ {c_int(c, bits)}, {c_int(mm, bits)} }}" for c, mm in ctx["tanh_lines_int"]]
     ctx["tanh_shift"] = qz - TANH_STEP_LOG2
     ctx["z_max"] = int(TANH_SEGMENTS) << ctx["tanh_shift"]
     ctx["one_h"] = c_int(1 << qh)
@@ -293,18 +299,17 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0)
 
 
 def _tanh_fixed(z, ctx):
-    """Table tanh on integer z (Q qz) -> Q qh, as the C does it (branch-free: the clamp keeps
-    the index at most TANH_SEGMENTS, whose interpolation reads the repeated last entry)."""
+    """Table tanh on integer z (Q qz) -> Q qh, as the C does it (branch-free): a = min(|z|, z_max)
+    (|z| < 2^31 by the sums' bounds), segment idx = a >> shift, y = c + (m a) >> shift; the clamp
+    lands on the last row (tanh(8), slope 0)."""
     zmax = int(ctx["z_max"])
-    zc = np.clip(z, -zmax, zmax)
-    a = np.abs(zc)
+    a = np.minimum(np.abs(z), zmax)
     sh = ctx["tanh_shift"]
     idx = a >> sh
-    frac = a & ((1 << sh) - 1)
-    tab = np.asarray(ctx["tanh_int"], dtype=np.int64)
-    lo, d = tab[idx], tab[idx + 1] - tab[idx]
-    y = lo + (qmpy32(d, frac, sh) if ctx["width"] == 32 else (d * frac) >> sh)
-    return np.where(zc < 0, -y, y)
+    lines = np.asarray(ctx["tanh_lines_int"], dtype=np.int64)
+    c, m = lines[idx, 0], lines[idx, 1]
+    y = c + (qmpy32(m, a, sh) if ctx["width"] == 32 else (m * a) >> sh)
+    return np.where(z < 0, -y, y)
 
 
 def fixed_inputs(ctx: dict, Xint) -> np.ndarray:
@@ -383,7 +388,7 @@ def fixed_ops(ctx: dict) -> dict:
             run(r * n, q32_qmacl=1)                                               # RPT || QMACL
         if L["act"] in ("tanh", "logsig"):
             run(r, i32_shift=1, i32_store=1)                                      # >> into the table's Q, store
-            run(r, i32_sat=1, i32_add=4, i32_shift=3 if w16 else 2, table_lookup=1, i32_load=1, i32_cmp=1,
+            run(r, i32_min=1, i32_add=3, i32_shift=2 if w16 else 1, table_lookup=1, i32_load=1, i32_cmp=1,
                 **({"q16_mac": 1} if w16 else {"q32_mul": 1}))                   # table_tanh
             if L["act"] == "logsig":
                 run(r, i32_add=1, i32_shift=1)

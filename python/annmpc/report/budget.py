@@ -161,9 +161,7 @@ def const_tables(ctx: dict) -> list:
             t += [(f"W{L['k']}", wt, L["rows"] * L["cols_pad"]), (f"B{L['k']}", "float" if f else "int32_t", L["rows"])]
         if ctx["needs_applied"]:
             t.append(("SWITCH_STATE", wt, 21))
-        if not f:
-            t.append(("TANH_TABLE", wt, seg))
-        elif ctx.get("tanh") == "table":
+        if not f or ctx.get("tanh") == "table":
             t.append(("TANH_LINE", wt, 2 * (seg - 1)))          # (c, m) per segment + the clamp row
         return t
     f32 = ctx["arithmetic"] == "float32"
