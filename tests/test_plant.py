@@ -183,17 +183,37 @@ def test_expm_is_scipys_bit_for_bit(monkeypatch):
         assert np.array_equal(real(a), scipy.linalg.expm(a)), a
 
 
-def test_the_plant_does_not_import_scipy_linalg():
+def test_the_plant_does_not_import_scipy_linalg(tmp_path):
     """What keeps `annmpc simulate` quick: building and running a plant leaves the 0.2 s
-    scipy.linalg package unimported (a behaviour check, not a timing)."""
+    scipy.linalg package unimported (a behaviour check, not a timing), and the exponentials
+    computed that way, in a process that never imported scipy.linalg, are scipy.linalg.expm's
+    bits (the in-process test above would reuse an already imported scipy.linalg)."""
     import subprocess
     import sys
+
+    import scipy
+    import scipy.linalg
+
+    from annmpc.physics import discrete
+    if discrete._scipy_version() < discrete._KERNEL_MIN_SCIPY:
+        pytest.skip(f"scipy {scipy.__version__}: the expm shortcut is off, scipy.linalg.expm is used")
+    rng = np.random.default_rng(3)
+    mats = [rng.standard_normal((n, n)) * s for n in (2, 3, 4, 5) for s in (1e-3, 0.5, 4.0, 40.0)]
+    np.save(tmp_path / "in.npy", np.array(mats, dtype=object), allow_pickle=True)
     code = ("import sys\n"
+            "import numpy as np\n"
             "from annmpc.physics.params import SystemParams\n"
             "from annmpc.physics.loads import Resistive\n"
             "from annmpc.physics.plant import make_plant\n"
+            "from annmpc.physics import discrete\n"
             "from annmpc.control.mpc import FSMPC\n"
             "pl = make_plant(SystemParams(), Resistive(10.0)); FSMPC(SystemParams()); pl.advance(100.0)\n"
-            "print('scipy.linalg' in sys.modules)\n")
+            f"mats = np.load({str(tmp_path / 'in.npy')!r}, allow_pickle=True)\n"
+            f"np.save({str(tmp_path / 'out.npy')!r}, np.array([discrete.expm(m) for m in mats], dtype=object),"
+            " allow_pickle=True)\n"
+            "print(discrete._kernel() is not None, 'scipy.linalg' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
+    assert out.stdout.split() == ["True", "False"]
+    got = np.load(tmp_path / "out.npy", allow_pickle=True)
+    for a, e in zip(mats, got):
+        assert np.array_equal(e, scipy.linalg.expm(a)), a

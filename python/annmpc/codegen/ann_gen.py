@@ -56,8 +56,8 @@ def folded_layers(model: ANNModel) -> list:
 
 
 def tanh_table_float() -> np.ndarray:
-    """tanh at the grid points 0, 1/32, ..., 8, plus a repeat of the last entry so that the
-    clamped index TANH_SEGMENTS interpolates to it without a branch."""
+    """tanh at the grid points 0, 1/32, ..., 8, plus a repeat of the last entry (the clamp
+    segment's end: its slope is 0). The C stores it as lines, see :func:`tanh_lines_float`."""
     t = np.tanh(np.arange(TANH_SEGMENTS + 1) / 2 ** TANH_STEP_LOG2)
     return np.append(t, t[-1])
 
@@ -288,6 +288,8 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0)
     t = np.asarray(ctx["tanh_int"], dtype=np.int64)
     m = t[1:] - t[:-1]
     ctx["tanh_lines_int"] = np.stack([t[:-1] - np.arange(len(m)) * m, m], axis=1)
+    if m.min() < 0 or ctx["tanh_lines_int"].min() < -2 ** (bits - 1) or ctx["tanh_lines_int"].max() >= 2 ** (bits - 1):
+        raise RuntimeError("internal: the tanh line table does not fit its type")  # depends on qh only
     ctx["tanh_lines"] = [f"{{ {c_int(c, bits)}, {c_int(mm, bits)} }}" for c, mm in ctx["tanh_lines_int"]]
     ctx["tanh_shift"] = qz - TANH_STEP_LOG2
     ctx["z_max"] = int(TANH_SEGMENTS) << ctx["tanh_shift"]

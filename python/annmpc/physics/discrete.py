@@ -4,62 +4,107 @@ The exponential is scipy's: :func:`expm` runs ``scipy.linalg.expm``'s own compil
 (``scipy.linalg._matfuncs_expm``: Al-Mohy & Higham's Pade order and scaling choice, then the Pade
 solve) and its squaring steps, without importing the ``scipy.linalg`` package, whose import
 (scipy.sparse, the array-API layer, numpy.testing) costs about 0.2 s: more than a whole
-``annmpc simulate`` run needs otherwise. The result is bit-for-bit ``scipy.linalg.expm``'s (a test
-checks it on every plant matrix and on random ones); for a diagonal or triangular matrix, or a
-scipy whose kernel is laid out differently, it simply calls ``scipy.linalg.expm``.
+``annmpc simulate`` run needs otherwise. The result is bit-for-bit ``scipy.linalg.expm``'s (tests
+check it on every plant matrix and on random ones, in a process that never imported
+scipy.linalg). The shortcut is taken only with the kernel layout it was checked against
+(scipy >= 1.17, whose kernel is plain C: older ones are Cython that imports scipy.linalg itself,
+and their pade_UV_calc has another signature) and after a self-check against a closed form; for
+any other scipy, any failure, a diagonal or triangular matrix, or an input that is not a real
+float64 square matrix it simply calls ``scipy.linalg.expm``.
 """
 from __future__ import annotations
 
 import importlib.machinery
 import importlib.util
+import math
 import os
 import sys
+import threading
 
 import numpy as np
 
 _KERNEL_NAME = "scipy.linalg._matfuncs_expm"
+_KERNEL_MIN_SCIPY = (1, 17)
+_kernel_lock = threading.Lock()
 _kernel_cache: list = []
 
 
-def _kernel():
-    """(pick_pade_structure, pade_UV_calc) from scipy's expm extension, or None."""
-    if not _kernel_cache:
-        found = None
+def _scipy_version() -> tuple:
+    import scipy
+    parts = []
+    for p in scipy.__version__.split(".")[:2]:
+        digits = "".join(ch for ch in p if ch.isdigit())
+        parts.append(int(digits) if digits else 0)
+    return tuple(parts)
+
+
+def _load_kernel():
+    """(pick_pade_structure, pade_UV_calc) of scipy's expm extension, or None."""
+    if _scipy_version() < _KERNEL_MIN_SCIPY:
+        return None
+    mod = sys.modules.get(_KERNEL_NAME)
+    if mod is None:
+        import scipy
+        spec = importlib.machinery.PathFinder.find_spec(
+            _KERNEL_NAME, [os.path.join(os.path.dirname(scipy.__file__), "linalg")])
+        if spec is None or spec.loader is None:
+            return None
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[_KERNEL_NAME] = mod              # the importlib recipe: scipy.linalg reuses it
         try:
-            mod = sys.modules.get(_KERNEL_NAME)
-            if mod is None:
-                import scipy
-                spec = importlib.machinery.PathFinder.find_spec(
-                    _KERNEL_NAME, [os.path.join(os.path.dirname(scipy.__file__), "linalg")])
-                if spec is not None and spec.loader is not None:
-                    mod = importlib.util.module_from_spec(spec)
-                    spec.loader.exec_module(mod)
-                    sys.modules[_KERNEL_NAME] = mod      # scipy.linalg, imported later, reuses it
-            if mod is not None:
-                found = (mod.pick_pade_structure, mod.pade_UV_calc)
-        except (ImportError, AttributeError, OSError):
-            found = None
-        _kernel_cache.append(found)
-    return _kernel_cache[0]
+            spec.loader.exec_module(mod)
+        except BaseException:
+            sys.modules.pop(_KERNEL_NAME, None)
+            raise
+    kernel = (mod.pick_pade_structure, mod.pade_UV_calc)
+    t = 0.7                                          # self-check: exp of a rotation generator
+    e = _kernel_expm(np.array([[0.0, -t], [t, 0.0]]), kernel)
+    ref = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+    if e is None or not np.allclose(e, ref, rtol=0, atol=1e-14):
+        return None
+    return kernel
+
+
+def _kernel():
+    with _kernel_lock:
+        if not _kernel_cache:
+            try:
+                found = _load_kernel()
+            except Exception:                        # any scipy that does not fit: the public path
+                found = None
+            _kernel_cache.append(found)
+        return _kernel_cache[0]
+
+
+def _kernel_expm(a: np.ndarray, kernel):
+    """scipy.linalg.expm's generic (neither triangular nor diagonal) case, step for step; None
+    if the kernel refuses."""
+    pick_pade_structure, pade_UV_calc = kernel
+    work = np.empty((5,) + a.shape)
+    work[0] = a
+    try:
+        m, s = pick_pade_structure(work)
+        if m <= 0 or pade_UV_calc(work, m) != 0:
+            return None
+    except (TypeError, ValueError):
+        return None
+    e = work[0]
+    for _ in range(s):
+        e = e @ e
+    return np.array(e)
 
 
 def expm(a) -> np.ndarray:
-    """Matrix exponential, identical to ``scipy.linalg.expm(a)`` for a real square matrix."""
-    a = np.asarray(a, dtype=float)
-    kernel = _kernel()
-    if (kernel is not None and a.ndim == 2 and a.shape[0] == a.shape[1] and a.shape[0] > 1
+    """Matrix exponential, identical to ``scipy.linalg.expm(a)``."""
+    a = np.asarray(a)
+    if (a.dtype == np.float64 and a.ndim == 2 and a.shape[0] == a.shape[1] and a.shape[0] > 1
             and np.any(np.tril(a, -1)) and np.any(np.triu(a, 1))):
-        # scipy.linalg.expm's generic (neither triangular nor diagonal) case, step for step
-        pick_pade_structure, pade_UV_calc = kernel
-        work = np.empty((5,) + a.shape)
-        work[0] = a
-        m, s = pick_pade_structure(work)
-        if m > 0 and pade_UV_calc(work, m) == 0:
-            e = work[0]
-            for _ in range(s):
-                e = e @ e
-            return np.array(e)
-    from scipy.linalg import expm as scipy_expm     # the rare cases: its own handling, errors
+        kernel = _kernel()
+        if kernel is not None:
+            e = _kernel_expm(a, kernel)
+            if e is not None:
+                return e
+    from scipy.linalg import expm as scipy_expm     # the other cases: its own handling, errors
     return scipy_expm(a)
 
 

@@ -153,7 +153,7 @@ C28X_WORDS = {"float": 2, "int32_t": 2, "uint32_t": 2, "int16_t": 1, "uint16_t":
 def const_tables(ctx: dict) -> list:
     """(name, C type, elements) of every const table the template emits for this context."""
     if ctx["kind"] == "ann":
-        seg = ctx.get("tanh_segments", 256) + 2
+        seg = ctx.get("tanh_segments", 256)
         f = ctx["arithmetic"] == "float32"
         wt = "float" if f else ("int16_t" if ctx["width"] == 16 else "int32_t")
         t = [] if f else [("IN_MAX", "int32_t", ctx["n_in"])]
@@ -162,7 +162,7 @@ def const_tables(ctx: dict) -> list:
         if ctx["needs_applied"]:
             t.append(("SWITCH_STATE", wt, 21))
         if not f or ctx.get("tanh") == "table":
-            t.append(("TANH_LINE", wt, 2 * (seg - 1)))          # (c, m) per segment + the clamp row
+            t.append(("TANH_LINE", wt, 2 * (seg + 1)))          # (c, m) per segment + the clamp row
         return t
     f32 = ctx["arithmetic"] == "float32"
     sw = [("SW_COST" if f32 else "SW_Q", "float" if f32 else "int32_t", 49)] if ctx.get("lambda_u") else []

@@ -215,7 +215,7 @@ def render_markdown(d: dict) -> str:
               + "; ".join(f"{n}: {', '.join(v)}" for n, v in var), ""]
     else:
         L += ["No annotation site changed its hit count between inputs: the counted path is data independent on "
-              "these inputs (for the ANN, the shorter saturated-tanh path is taken only for |z| >= 8).", ""]
+              "these inputs (the ANN's table tanh and clamps are branch-free: one path for every input).", ""]
     bad = [label(r) for r in code_rows if "error" not in r["ops_check"] and not r["ops_check"]["equal"]]
     if bad:
         L += [f"**Generator and measurement differ for {', '.join(bad)}: regenerate, and fix ann_gen/mpc_gen "
