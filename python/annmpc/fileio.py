@@ -1,6 +1,6 @@
-"""Atomic file output: write to a temporary file beside the target, then rename over it.
-
-A crash or an error half-way leaves the previous file (or none) in place, never a torn one.
+"""File I/O. Output is atomic: write to a temporary file beside the target, then rename over it,
+so a crash or an error half-way leaves the previous file (or none) in place, never a torn one.
+A user's input file is read whole, once, with a one-line error if it cannot be.
 """
 from __future__ import annotations
 
@@ -51,6 +51,16 @@ def _umask() -> int:
     m = os.umask(0)
     os.umask(m)
     return m
+
+
+def read_input(path, what: str = "") -> bytes:
+    """The bytes of a user's input file; a :class:`ConfigError` "cannot read <what> <path>: <why>"
+    if it cannot be read."""
+    from .errors import ConfigError
+    try:
+        return Path(path).read_bytes()
+    except OSError as e:
+        raise ConfigError(f"cannot read {what + ' ' if what else ''}{path}: {e.strerror or e}") from None
 
 
 def write_bytes(path, data: bytes) -> None:

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
+from ..fileio import read_input
 from .matlab import MatlabNet, file_info
 
 CONSTANTS_MARK = "% ===== NEURAL NETWORK CONSTANTS ====="
@@ -224,10 +225,7 @@ def parse(text: str, where: str = "genFunction file") -> MatlabNet:
 
 def read_genfunction(path) -> MatlabNet:
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise ConfigError(f"cannot read {path}: {e.strerror}") from None
+    data = read_input(path)
     net = parse(data.decode("latin-1"), path.name)
     net.source = {**file_info(path.name, data, "matlab-genfunction"),
                   **{k: v for k, v in net.source.items() if k != "format"}}

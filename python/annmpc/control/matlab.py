@@ -28,12 +28,14 @@ from __future__ import annotations
 import hashlib
 import re
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
 
 import numpy as np
 
 from .. import __version__
 from ..errors import ConfigError
+from ..fileio import read_input
 from . import features as feat
 from .ann import CLASSES, N_CLASSES, ANNModel, Layer, minmax_gain_offset
 
@@ -327,13 +329,14 @@ def read_mat(path) -> MatlabNet:
     from scipy.io.matlab import MatlabObject
     path = Path(path)
     where = path.name
+    if not path.exists():
+        raise ConfigError(f"{where}: file not found")
+    data = read_input(path)                     # read once: parsed and hashed
     try:
-        d = loadmat(str(path))                  # no squeeze: an (S, 1) weight stays a matrix
+        d = loadmat(BytesIO(data))           # no squeeze: an (S, 1) weight stays a matrix
     except NotImplementedError:
         raise ConfigError(f"{where}: a -v7.3 (HDF5) .mat file; save it with save(..., '-v7') "
                           "(tools/export_for_annmpc.m does)") from None
-    except FileNotFoundError:
-        raise ConfigError(f"{where}: file not found") from None
     except Exception as e:  # noqa: BLE001 - scipy raises many types for a file that is not a .mat
         raise ConfigError(f"{where}: not a MATLAB .mat file ({type(e).__name__}: {str(e)[:80]})") from None
     d = {k: v for k, v in d.items() if not k.startswith("__")}
@@ -378,4 +381,4 @@ def read_mat(path) -> MatlabNet:
     n_raw = int(_mat_num(d, "x1_xrows", where).item()) if "x1_xrows" in d else None
     return MatlabNet(layers, chain("x1", {"removeconstantrows": "keep", "mapminmax": "xoffset"}),
                      chain("y1", {"removeconstantrows": "keep", "mapminmax": "xoffset"}), n_raw,
-                     file_info(path.name, path.read_bytes(), "matlab-mat"))
+                     file_info(path.name, data, "matlab-mat"))

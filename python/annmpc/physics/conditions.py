@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Optional
 
 from ..errors import ConfigError
+from ..fileio import read_input
 from .loads import Load, OpenCircuit, Rectifier, Resistive, load_from_dict, load_to_dict
 from .params import SystemParams
 from .units import parse_si
@@ -288,10 +289,7 @@ def parse_conditions(obj, where: str = "conditions") -> list:
 def load_conditions_file(path) -> list:
     """Read a TOML (``.toml``) or JSON condition list; see :func:`condition_from_dict`."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as e:
-        raise ConfigError(f"cannot read condition file {path}: {e.strerror}") from None
+    raw = read_input(path, "condition file")
     if path.suffix.lower() == ".toml":
         import tomllib
         try:
