@@ -126,22 +126,35 @@ def quantise(x, scales) -> list:
     return out
 
 
+class CControllerBase:
+    """The C controller protocol of the lockstep, wherever the C runs (cffi on the host, the
+    emulated Cortex-M4F, a PIL target): ``entry`` (the manifest's), ``name``, ``kind``, ``fixed``,
+    ``quantise``, ``step`` (physical inputs) and, from each target, ``reset``, ``step_raw`` (the
+    C ABI's inputs) and ``debug``."""
+
+    def __init__(self, entry: dict):
+        self.entry = entry
+        self.name, self.kind = entry["name"], entry["kind"]
+        self.fixed = entry["arithmetic"] == "fixed"
+        self.scales = [i["scale"] for i in entry["inputs"]]
+
+    def quantise(self, x):
+        return quantise(x, self.scales)
+
+    def step(self, x) -> int:
+        return self.step_raw(self.quantise(x) if self.fixed else [float(v) for v in x])
+
+
 def is_c_controller(obj) -> bool:
-    """The C controller protocol of the lockstep (CController, and the emulated or PIL targets)."""
-    return all(hasattr(obj, a) for a in ("reset", "step", "step_raw", "debug", "quantise", "fixed", "kind",
-                                         "entry", "name"))
+    return isinstance(obj, CControllerBase)
 
 
-class CController:
+class CController(CControllerBase):
     """One compiled controller behind the Python controller protocol (reset / step)."""
 
     def __init__(self, built: BuiltControllers, name: str):
-        self.entry = built.entry(name)
+        super().__init__(built.entry(name))
         self.ffi, self.lib = built.ffi, built.lib
-        self.name = name
-        self.kind = self.entry["kind"]
-        self.fixed = self.entry["arithmetic"] == "fixed"
-        self.scales = [i["scale"] for i in self.entry["inputs"]]
         self.state = self.ffi.new(f"{self.entry['state_type']} *")
         self.buf = self.ffi.new(f"{self.entry['input_type']}[8]")
         self._init = getattr(self.lib, self.entry["init"])
@@ -151,16 +164,10 @@ class CController:
     def reset(self) -> None:
         self._init(self.state)
 
-    def quantise(self, x):
-        return quantise(x, self.scales)
-
     def step_raw(self, x) -> int:
         for i in range(8):
             self.buf[i] = x[i]
         return int(self._step(self.state, self.buf))
-
-    def step(self, x) -> int:
-        return self.step_raw(self.quantise(x) if self.fixed else [float(v) for v in x])
 
     def sync(self, u: int) -> None:
         """Tell the controller the vector really applied (when another controller drove the

@@ -164,6 +164,11 @@ def unicorn_available() -> bool:
     return True
 
 
+def require_unicorn() -> None:
+    if not unicorn_available():
+        raise MeasureError("the unicorn engine is not installed (pip install unicorn)")
+
+
 DWT_BASE = 0xE0001000                   # DWT_CTRL, DWT_CYCCNT (+4)
 SCS_BASE = 0xE000E000                   # system control space (DEMCR at +0xDFC)
 

@@ -190,7 +190,7 @@ def lockstep(params: SystemParams, load, reference_controller, c_controller, t_e
     res.meta = {"reference": getattr(reference_controller, "name", type(reference_controller).__name__),
                 "model_mismatch": model_mismatch, "computation_delay": bool(delay),
                 "adc": adc.to_dict() if hasattr(adc, "to_dict") else (None if adc is None else "custom")}
-    _analyse(res, X, reference_controller, float_reference)
+    _analyse(res, X, applied, reference_controller, float_reference)
     return res
 
 
@@ -202,7 +202,8 @@ def _margins_mpc(J: np.ndarray, u_a: np.ndarray, u_b: np.ndarray, horizon: int):
     return J[r, u_a] - J[r, u_b], J[r, u_b]
 
 
-def _analyse(res: LockstepResult, X: np.ndarray, ref, fref) -> None:
+def _analyse(res: LockstepResult, X: np.ndarray, applied: np.ndarray, ref, fref) -> None:
+    """``applied``: the vector both sides were told at each sample (features.applied_from_decisions)."""
     n = len(res.u_c)
     st = res.stats
     st["steps"] = int(n)
@@ -230,8 +231,7 @@ def _analyse(res: LockstepResult, X: np.ndarray, ref, fref) -> None:
         near = 0
         for k in ks:
             x_prev = X[k - 1] if k > 0 else np.zeros(8)
-            applied = int(res.sim.decisions[k - 1]) if k > 0 else 6     # what both sides were told
-            J, beta = mpc_cost_bounds(model, opts, X[k], x_prev, applied)
+            J, beta = mpc_cost_bounds(model, opts, X[k], x_prev, int(applied[k]))
             Jr = res.dbg_ref[k]
             if opts.horizon >= 2:
                 ic = int(np.argmin(res.dbg_c[k]))         # the C's best sequence (first minimum)
@@ -249,7 +249,7 @@ def _analyse(res: LockstepResult, X: np.ndarray, ref, fref) -> None:
         st["unexplained"] = int(len(ks) - near)
     else:  # float ANN
         model = ref.model
-        Xm = feat.build(model.features, X, feat.applied_from_decisions(res.sim.decisions))
+        Xm = feat.build(model.features, X, applied)
         bound = ann_logit_bounds(model, Xm, ref.tanh)
         err = np.abs(res.dbg_c - res.dbg_ref)
         st["logit_err_max"] = float(err.max()) if n else 0.0

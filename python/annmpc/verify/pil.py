@@ -15,7 +15,7 @@ from pathlib import Path
 
 from ..codegen import porting as P
 from ..errors import ConfigError
-from .cbuild import quantise
+from .cbuild import CControllerBase
 from .toolchain import host_cc, run_tool
 
 STALE_LIMIT = 4                 # stale frames (an earlier request's) skipped before giving up
@@ -197,15 +197,13 @@ def _first_line(e) -> str:
     return s.splitlines()[0] if s else type(e).__name__
 
 
-class PILController:
+class PILController(CControllerBase):
     """A controller running on the PIL target (C controller protocol); ``measurements()`` gives
     the target's cycle counts of every step."""
 
     def __init__(self, link: PILLink, entry: dict):
-        self.link, self.entry = link, entry
-        self.name, self.kind = entry["name"], entry["kind"]
-        self.fixed = entry["arithmetic"] == "fixed"
-        self.scales = [i["scale"] for i in entry["inputs"]]
+        super().__init__(entry)
+        self.link = link
         self.i = link.index(self.name)
         if link.controllers[self.i]["debug_length"] != entry["debug"]["length"]:
             raise PILError(f"{self.name}: the target's debug length differs from the manifest's")
@@ -217,16 +215,10 @@ class PILController:
         self.link.reset(self.i)
         self._debug = []
 
-    def quantise(self, x):
-        return quantise(x, self.scales)
-
     def step_raw(self, x) -> int:
         u, cyc, self._debug = self.link.step(self.i, x)
         self.cycles.append(cyc)
         return u
-
-    def step(self, x) -> int:
-        return self.step_raw(self.quantise(x) if self.fixed else [float(v) for v in x])
 
     def debug(self):
         return list(self._debug)
@@ -241,8 +233,6 @@ class PILController:
 class PILBackend:
     """``backend(built, name)`` of the SIL for a PIL link: the firmware's own C only."""
 
-    target = "pil"
-
     def __init__(self, link: PILLink, fw):
         self.link, self.fw = link, fw
         self.target = f"pil:{link.target}"
@@ -254,16 +244,14 @@ class PILBackend:
         return PILController(self.link, built.entry(name))
 
 
-HOST_TARGET_FLAGS = ("-std=c99", "-O2", "-DANNMPC_PIL_HOST", "-DANNMPC_CYCLES_HOST", "-D_POSIX_C_SOURCE=199309L")
-
-
-def build_host_target(directory, exe, cc: str | None = None, extra=()) -> Path:
-    """Compile the PIL target for this machine (byte I/O on stdin/stdout)."""
-    from .selftest import kit
+def build_host_target(directory, exe, cc: str | None = None) -> Path:
+    """Compile the PIL target for this machine (byte I/O on stdin/stdout): the self-test's
+    sources and host flags, with the PIL target's main instead of the self-test's."""
+    from .selftest import HOST_BASE_FLAGS, _sources, kit
     m, d = kit(directory)
     cc = cc or host_cc()
     if cc is None:
         raise PILError("no host C compiler (gcc, cc or clang)")
-    srcs = [d / s for c in m["controllers"] for s in c["sources"]] + [d / "annmpc_selftest.c", d / "annmpc_pil_target.c"]
-    run_tool([cc, *HOST_TARGET_FLAGS, *extra, f"-I{d}", *srcs, "-o", exe, "-lm"])
+    run_tool([cc, *HOST_BASE_FLAGS, "-DANNMPC_PIL_HOST", f"-I{d}", *_sources(m, d), d / "annmpc_pil_target.c",
+              "-o", exe, "-lm"])
     return Path(exe)

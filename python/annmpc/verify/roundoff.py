@@ -151,13 +151,13 @@ def debug_bounds(reference, X, u) -> np.ndarray:
     inputs (steps x 8), ``u`` the vectors chosen (the applied vector of delay compensation).
     Shape (steps, debug length)."""
     X = np.asarray(X, dtype=float)
+    from ..control import features as feat
     if reference.kind == "fsmpc":
+        applied = feat.applied_from_decisions(u)
         rows = []
         for k in range(len(X)):
             x_prev = X[k - 1] if k > 0 else np.zeros(8)
-            applied = int(u[k - 1]) if k > 0 else 6
-            rows.append(mpc_cost_bounds(reference.model, reference.options, X[k], x_prev, applied)[1])
+            rows.append(mpc_cost_bounds(reference.model, reference.options, X[k], x_prev, int(applied[k]))[1])
         return np.array(rows).reshape(len(X), -1)
-    from ..control import features as feat
     model = reference.model
     return ann_logit_bounds(model, feat.build(model.features, X, feat.applied_from_decisions(u)), reference.tanh)

@@ -26,15 +26,16 @@ import struct
 import subprocess
 from pathlib import Path
 
+from ..codegen.porting import CYCLE_UNITS
 from ..errors import ConfigError
 from .cbuild import read_manifest
-from .toolchain import ARM_FLAGS, MeasureError, host_cc, run_tool, scratch_dir
+from .toolchain import ARM_FLAGS, MeasureError, arm_objects, host_cc, run_tool, scratch_dir
 
 SCHEMA = "annmpc.selftest/1"
 TARGETS = ("host", "cortex-m4", "pil")
 RESULT_FIELDS = ("steps", "mismatches", "first_mismatch", "cycles_min", "cycles_max", "cycles_total", "unit")
-UNITS = {0: "none", 1: "cycles", 2: "ns", 3: "ticks"}
-HOST_FLAGS = ("-std=c99", "-O2", "-DANNMPC_SELFTEST_MAIN", "-DANNMPC_CYCLES_HOST", "-D_POSIX_C_SOURCE=199309L")
+HOST_BASE_FLAGS = ("-std=c99", "-O2", "-DANNMPC_CYCLES_HOST", "-D_POSIX_C_SOURCE=199309L")
+HOST_FLAGS = (*HOST_BASE_FLAGS, "-DANNMPC_SELFTEST_MAIN")
 M4_DEFINES = ("-DANNMPC_CYCLES_DWT",)
 WORK_ADDR = 0x2000_0000
 RESULT_ADDR = 0x2001_0000
@@ -76,7 +77,7 @@ def run_host(m: dict, d: Path, work: Path, cc: str | None = None) -> tuple:
     rows = []
     for line in p.stdout.splitlines():
         raw = json.loads(line)
-        rows.append(row(m, raw["controller"], "host", raw, UNITS.get(int(raw["unit"]), "?")))
+        rows.append(row(m, raw["controller"], "host", raw, CYCLE_UNITS.get(int(raw["unit"]), "?")))
     if len(rows) != len(m["controllers"]):
         raise MeasureError(f"the host self-test printed {len(rows)} results for {len(m['controllers'])} "
                            f"controllers (exit {p.returncode}): {p.stderr.strip()[-200:]}")
@@ -95,22 +96,14 @@ def fused_multiply_adds(objects) -> int | None:
     return n
 
 
-def m4_objects(m: dict, d: Path, work: Path, extra_sources=()) -> list:
-    if shutil.which("clang") is None:
-        raise MeasureError("clang not installed")
-    objs = []
-    for src in [*_sources(m, d), *extra_sources]:
-        o = work / (Path(src).stem + ".arm.o")
-        run_tool(["clang", *ARM_FLAGS, *M4_DEFINES, "-c", f"-I{d}", src, "-o", o])
-        objs.append(o)
-    return objs
+def m4_objects(m: dict, d: Path, work: Path) -> list:
+    return arm_objects(_sources(m, d), d, work, M4_DEFINES)
 
 
 def run_m4(m: dict, d: Path, work: Path) -> tuple:
     """(rows, target info) of the self-test on the emulated Cortex-M4F."""
-    from .cortex_m4 import M4Machine, link_arm, unicorn_available
-    if not unicorn_available():
-        raise MeasureError("the unicorn engine is not installed (pip install unicorn)")
+    from .cortex_m4 import M4Machine, link_arm, require_unicorn
+    require_unicorn()
     objs = m4_objects(m, d, work)
     mach = M4Machine(link_arm(objs), counting=True)
     rows = []
@@ -136,14 +129,14 @@ def run_selftest(directory, targets=("host", "cortex-m4"), *, pil=None, work=Non
                     r, i = run_host(m, d, work)
                 elif t == "cortex-m4":
                     r, i = run_m4(m, d, work)
+                elif t == "pil":
+                    if pil is None:
+                        raise ConfigError("target pil needs a serial port (--port)")
+                    r, i = pil.selftest(m)
+                else:
+                    raise ConfigError(f"unknown target {t!r} (have: {', '.join(TARGETS)})")
             except MeasureError as e:
                 raise MeasureError(f"target {t}: {e}") from None
-            if t == "pil":
-                if pil is None:
-                    raise ConfigError("target pil needs a serial port (--port)")
-                r, i = pil.selftest(m)
-            elif t not in ("host", "cortex-m4"):
-                raise ConfigError(f"unknown target {t!r} (have: {', '.join(TARGETS)})")
             rows += r
             info[t] = i
     finally:

@@ -15,10 +15,9 @@ import shutil
 import struct
 from pathlib import Path
 
-from .cbuild import CController, quantise
-from .toolchain import ARM_FLAGS, MeasureError, run_tool, scratch_dir
+from .cbuild import CControllerBase
+from .toolchain import MeasureError, arm_objects, scratch_dir
 
-SIL_TARGETS = ("host", "cortex-m4")
 STATE_BASE = 0x2000_0000
 IN_ADDR = 0x2003_0000
 
@@ -38,21 +37,14 @@ class M4Session:
     """The controllers of one folder, compiled for the Cortex-M4F and loaded in one emulator."""
 
     def __init__(self, directory: Path, manifest: dict):
-        from .cortex_m4 import M4Machine, link_arm, unicorn_available
-        if not unicorn_available():
-            raise MeasureError("the unicorn engine is not installed (pip install unicorn)")
+        from .cortex_m4 import M4Machine, link_arm, require_unicorn
+        require_unicorn()
         work = scratch_dir("annmpc-m4sil-")
         try:
-            objs = []
-            for c in manifest["controllers"]:
-                for src in c["sources"]:
-                    o = work / (Path(src).stem + ".arm.o")
-                    run_tool(["clang", *ARM_FLAGS, "-c", f"-I{directory}", Path(directory) / src, "-o", o])
-                    objs.append(o)
             shim = work / "annmpc_m4_shim.c"
             shim.write_text(_shim(manifest))
-            run_tool(["clang", *ARM_FLAGS, "-c", f"-I{directory}", shim, "-o", work / "shim.o"])
-            self.machine = M4Machine(link_arm([*objs, work / "shim.o"]))
+            srcs = [Path(directory) / src for c in manifest["controllers"] for src in c["sources"]]
+            self.machine = M4Machine(link_arm(arm_objects([*srcs, shim], directory, work)))
         finally:
             shutil.rmtree(work, ignore_errors=True)
         self.next_state = STATE_BASE
@@ -68,14 +60,12 @@ class M4Session:
         return addr
 
 
-class M4Controller:
+class M4Controller(CControllerBase):
     """A controller executing as ARM code in the emulated Cortex-M4F (C controller protocol)."""
 
     def __init__(self, session: M4Session, entry: dict):
-        self.session, self.entry = session, entry
-        self.name, self.kind = entry["name"], entry["kind"]
-        self.fixed = entry["arithmetic"] == "fixed"
-        self.scales = [i["scale"] for i in entry["inputs"]]
+        super().__init__(entry)
+        self.session = session
         self.state = session.alloc(session.word(f"{self.name}_m4_size"))
         self.dbg_addr = self.state + session.word(f"{self.name}_m4_debug")
         n = entry["debug"]["length"]
@@ -86,16 +76,10 @@ class M4Controller:
     def reset(self) -> None:
         self.session.machine.call(self.entry["init"], self.state)
 
-    def quantise(self, x):
-        return quantise(x, self.scales)
-
     def step_raw(self, x) -> int:
         m = self.session.machine
         m.write(IN_ADDR, self._in.pack(*x))
         return m.call(self.entry["step"], self.state, IN_ADDR) & 0xFFFF
-
-    def step(self, x) -> int:
-        return self.step_raw(self.quantise(x) if self.fixed else [float(v) for v in x])
 
     def debug(self):
         return list(self._dbg.unpack(self.session.machine.read(self.dbg_addr, self._dbg.size)))
@@ -114,10 +98,3 @@ class M4Backend:
         if key not in self.sessions:
             self.sessions[key] = M4Session(Path(built.directory), built.manifest)
         return M4Controller(self.sessions[key], built.entry(name))
-
-
-def host_backend(built, name: str) -> CController:
-    return CController(built, name)
-
-
-host_backend.target = "host"

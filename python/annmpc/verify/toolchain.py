@@ -72,6 +72,18 @@ def cross_object(fw_dir, entry: dict, work, flags) -> Path:
     return obj
 
 
+def arm_objects(sources, include_dir, work, defines=()) -> list:
+    """Each source compiled by clang for the Cortex-M4F (``ARM_FLAGS``) into ``work``."""
+    if shutil.which("clang") is None:
+        raise MeasureError("clang not installed")
+    objs = []
+    for src in sources:
+        o = Path(work) / (Path(src).stem + ".arm.o")
+        run_tool(["clang", *ARM_FLAGS, *defines, "-c", f"-I{include_dir}", src, "-o", o])
+        objs.append(o)
+    return objs
+
+
 def section_sizes(obj: Path) -> dict:
     """{section: bytes} of the allocated sections of an ELF object (any word size)."""
     from .elf import Elf
