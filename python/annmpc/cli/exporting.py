@@ -2,7 +2,6 @@
 checked with onnx's reference evaluator, written atomically. Needs ``pip install 'annmpc[onnx]'``."""
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 from .common import UsageError, print_json
@@ -10,15 +9,14 @@ from .common import UsageError, print_json
 
 def cmd_export(a) -> int:
     from ..codegen import onnx_export as ox
-    from ..control.ann import load_model
+    from ..control.ann import load_model_file
     from ..fileio import write_bytes
     outputs = tuple(o.strip() for o in a.outputs.split(",") if o.strip())
     mpath = Path(a.model)
     if not mpath.is_file():
         raise UsageError(f"model {mpath} not found")
     ox.require_onnx()                              # the missing-package error before any work
-    model = load_model(mpath)
-    sha = hashlib.sha256(mpath.read_bytes()).hexdigest()
+    model, sha = load_model_file(mpath)
     proto = ox.build(model, dtype=a.dtype, outputs=outputs, model_sha256=sha)
     check = ox.reference_check(proto, model)
     tol = 1e-4 if a.dtype == "float32" else 1e-10

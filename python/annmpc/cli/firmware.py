@@ -2,7 +2,6 @@
 content hash under ``--cache`` (default build/cache); the C is written atomically."""
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 from ..errors import ConfigError
@@ -32,41 +31,34 @@ def _hardware_spec(a, params):
 
 def cmd_firmware(a) -> int:
     from ..codegen.firmware import FirmwareOptions
-    from ..control.ann import check_use, load_model
+    from ..control.ann import check_use, load_model_file
     from ..control.mpc import MPCOptions
     from ..verify.golden import generate_firmware
     params, _load, _case, _t = plant_from_args(a)
     if a.profile == "paper" and (a.rated_R is not None or a.dagger_rounds is not None or a.features is not None):
         raise UsageError("--rated-R, --dagger-rounds and --features apply to --profile hardware")
-    if a.profile == "hardware" and a.dagger_rounds is None:
-        from ..learn.hardware import DEFAULT_DAGGER_ROUNDS
-        a.dagger_rounds = DEFAULT_DAGGER_ROUNDS
     spec = _hardware_spec(a, params) if a.profile == "hardware" and not a.model else None
     quiet = a.json
     ds = None
-    report = {}
     if a.model:
         mpath = Path(a.model)
     elif spec is not None:
         from ..learn.pipeline import ensure_hardware_model
-        mpath, report = ensure_hardware_model(Path(a.cache), spec, quiet=quiet)
+        mpath, _report = ensure_hardware_model(Path(a.cache), spec, quiet=quiet)
     else:
         from ..learn.pipeline import ensure_model
         mpath, ds = ensure_model(Path(a.cache), 70, hidden=a.hidden or 15, seed=a.seed, quiet=quiet)
-    model = load_model(mpath)
+    model, sha = load_model_file(mpath)
     check_use(model, params, where=str(mpath))
     if a.profile == "hardware" and model.profile != "hardware":
         raise UsageError(f"{mpath} is a {model.profile} network, not a hardware one (drop --profile hardware)")
     mpc = mpc_options_from_args(a)
     if model.profile == "hardware":
         # the firmware's FS-MPC is the network's own expert
-        e = model.expert or {}
-        mpc = MPCOptions(delay_comp=bool(e.get("delay_comp", True)), horizon=int(e.get("horizon", 1)),
-                         measured_io=bool(e.get("measured_io", False)), lambda_u=float(e.get("lambda_u", 0.0)))
+        mpc = MPCOptions.from_dict({"delay_comp": True, **(model.expert or {})})
     extra = {"model_file": str(mpath)}
     if ds is not None and ds.X.shape[1] == model.inputs:
         extra["tanh_table_decision_agreement"] = tanh_agreement(model, ds.X)
-    sha = hashlib.sha256(mpath.read_bytes()).hexdigest()
     if a.margin is None:
         # a hardware network's envelope is its plant's whole operating range (start-ups and load
         # steps included): 50 % headroom; measured at h3, q16 vs float 99.4 % instead of 98.9 %
@@ -79,13 +71,12 @@ def cmd_firmware(a) -> int:
                                      steps=a.golden_steps)
     except ValueError as e:           # range analysis cannot fit a format: a user-visible limit
         raise ConfigError(f"code generation failed: {e}") from None
-    meta = model.meta.get("training", {}).get("metrics", {})
-    test_acc = report.get("test_accuracy", (model.meta.get("hardware", {}).get("rounds") or [{}])[-1].get(
-        "test_accuracy", meta.get("test_accuracy")))
+    rounds = model.meta.get("hardware", {}).get("rounds")          # a hardware network's DAgger rounds
+    test_acc = (rounds[-1] if rounds else model.meta.get("training", {}).get("metrics", {})).get("test_accuracy")
     if a.json:
         print_json({"out": str(a.out), "model_file": str(mpath), "profile": model.profile, "network": model.shape_text,
                     "test_accuracy": test_acc, "expert": model.expert or {"kind": "fsmpc", **mpc.to_dict()},
-                    "plant": params.to_dict(), "rounds": report.get("rounds"),
+                    "plant": params.to_dict(), "rounds": rounds,
                     "controllers": [{k: c[k] for k in ("name", "kind", "arithmetic", "ops")}
                                     for c in manifest["controllers"]],
                     "files": manifest["files"]})

@@ -291,19 +291,26 @@ def model_from_json(d, where: str = "model") -> ANNModel:
     return m.check(where)
 
 
-def load_model(path) -> ANNModel:
+def load_model_file(path) -> tuple:
+    """(model, sha256 of the file's bytes): the file read once, for what records its hash."""
+    import hashlib
+
+    from ..fileio import read_input
     path = Path(path)
+    data = read_input(path, "model")
     try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as e:
-        raise ConfigError(f"cannot read model {path}: {e.strerror}") from None
+        text = data.decode("utf-8")
     except UnicodeDecodeError:
         raise ConfigError(f"{path} is not a model.json (not UTF-8 text)") from None
     try:
         d = json.loads(text)
     except json.JSONDecodeError as e:
         raise ConfigError(f"{path} is not valid JSON (line {e.lineno}: {e.msg})") from None
-    return model_from_json(d, where=str(path))
+    return model_from_json(d, where=str(path)), hashlib.sha256(data).hexdigest()
+
+
+def load_model(path) -> ANNModel:
+    return load_model_file(path)[0]
 
 
 class ANNController:

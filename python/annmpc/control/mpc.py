@@ -73,10 +73,18 @@ class MPCOptions:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "MPCOptions":
+        """The options of a recorded dict (a manifest's, a model's expert); other keys ignored."""
+        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
+
+
+_SWITCH_COUNTS = np.asarray(SWITCH_COUNTS, dtype=float)
+
 
 def switch_costs(lambda_u: float) -> np.ndarray:
     """lambda_u * (legs that switch) for every transition a -> b, shape (7, 7)."""
-    return lambda_u * np.asarray(SWITCH_COUNTS, dtype=float)
+    return lambda_u * _SWITCH_COUNTS
 
 
 @dataclass(frozen=True)

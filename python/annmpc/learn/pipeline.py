@@ -72,7 +72,8 @@ def hardware_keys(spec) -> tuple:
 
 def ensure_hardware_model(cache: Path, spec, *, quiet: bool = False, workers: int = 2):
     """The hardware profile's network for ``spec`` (learn.hardware): expert data and model cached
-    by content key; returns (model path, report)."""
+    by content key; returns (model path, report): the training report, or {"cached": True} (the
+    model's meta holds its rounds)."""
     from .dataset import load_dataset
     from .hardware import envelope, expert_dataset, train_hardware
     dkey, mkey = hardware_keys(spec)
@@ -81,9 +82,7 @@ def ensure_hardware_model(cache: Path, spec, *, quiet: bool = False, workers: in
     dpath = cache / f"hardware-h{spec.horizon}-dataset-{dkey}.npz"
     if mpath.is_file():
         log(f"model: cached {mpath}", quiet)
-        rep = json.loads(mpath.read_text(encoding="utf-8")).get("hardware", {})
-        rounds = rep.get("rounds") or [{}]
-        return mpath, {"test_accuracy": rounds[-1].get("test_accuracy"), "rounds": rounds, "cached": True}
+        return mpath, {"cached": True}
     t0 = time.perf_counter()
     if dpath.is_file():
         ds = load_dataset(dpath)

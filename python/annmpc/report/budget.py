@@ -245,9 +245,7 @@ def pseudo_counts(ctx: dict) -> dict:
 # ---------------------------------------------------------------- horizon variants
 def mpc_options(manifest: dict, horizon: int):
     from ..control.mpc import MPCOptions
-    o = dict(manifest.get("mpc_options") or {})
-    o["horizon"] = horizon
-    return MPCOptions(**{k: o[k] for k in ("delay_comp", "horizon", "measured_io", "lambda_u") if k in o})
+    return MPCOptions.from_dict({**(manifest.get("mpc_options") or {}), "horizon": horizon})
 
 
 def synthetic_model(features, hidden: int, seed: int = 0):

@@ -26,14 +26,13 @@ import struct
 import subprocess
 from pathlib import Path
 
-from ..codegen.porting import CYCLE_UNITS
+from ..codegen.porting import CYCLE_UNITS, RESULT_FIELDS
 from ..errors import ConfigError
 from .cbuild import read_manifest
 from .toolchain import ARM_FLAGS, MeasureError, arm_objects, host_cc, run_tool, scratch_dir
 
 SCHEMA = "annmpc.selftest/1"
 TARGETS = ("host", "cortex-m4", "pil")
-RESULT_FIELDS = ("steps", "mismatches", "first_mismatch", "cycles_min", "cycles_max", "cycles_total", "unit")
 HOST_BASE_FLAGS = ("-std=c99", "-O2", "-DANNMPC_CYCLES_HOST", "-D_POSIX_C_SOURCE=199309L")
 HOST_FLAGS = (*HOST_BASE_FLAGS, "-DANNMPC_SELFTEST_MAIN")
 M4_DEFINES = ("-DANNMPC_CYCLES_DWT",)
