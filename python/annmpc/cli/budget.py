@@ -38,13 +38,12 @@ def cmd_budget(a) -> int:
     from ..report import budget
     from ..report import measured as meas
     from ..report.budget_report import chart, check_mark, label, render_markdown
-    from ..verify.cbuild import read_manifest
     if not (Path(a.firmware) / "manifest.json").is_file():
         raise UsageError(f"no manifest.json in {a.firmware} (run `make firmware` first, or pass --firmware DIR)")
     measured = meas.load_measured(a.measured) if a.measured else None        # a bad file fails before the work
     data = jsonable(budget.collect(a.firmware, target=a.target, measure=a.measure, m4=a.m4))
     if measured is not None:
-        meas.merge_measured(data, measured, str(a.measured), read_manifest(a.firmware).get("firmware_sha256"))
+        meas.merge_measured(data, measured, str(a.measured), data["manifest"]["firmware_sha256"])
     out = Path(a.out)
     write_json(out / "budget.json", data)
     write_text(out / "report.md", render_markdown(data) + meas.measured_markdown(data))

@@ -52,12 +52,11 @@ def cmd_selftest(a) -> int:
         raise UsageError("--targets pil needs --port PORT")
     if a.port and "pil" not in targets:
         raise UsageError("--port is for --targets pil")
-    m, _d = selftest.kit(a.firmware)
     link = None
     try:
         if a.port:
             from ..verify.pil import PILLink
-            link = PILLink.open(a.port, m, baud=a.baud, timeout=a.pil_timeout)
+            link = PILLink.open(a.port, selftest.kit(a.firmware)[0], baud=a.baud, timeout=a.pil_timeout)
         rep = selftest.run_selftest(a.firmware, targets, pil=link)
     except MeasureError as e:
         raise ConfigError(str(e)) from None

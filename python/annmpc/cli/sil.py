@@ -125,8 +125,9 @@ def cmd_sil(a) -> int:
         from ..verify.cases import envelope_loads, parse_loads
         text = a.loads
         if text is None:
-            rated = fw.model.meta.get("hardware", {}).get("spec", {}).get("rated_R", 10.0)
-            text = envelope_loads(float(rated))
+            from ..learn.hardware import DEFAULT_RATED_R
+            rated = fw.model.meta.get("hardware", {}).get("spec", {}).get("rated_R", DEFAULT_RATED_R)
+            text = envelope_loads(float(rated), fw.params.omega)
         cases = parse_loads(text, fw.params.with_(rotation=fw.model.rotation) if hardware else fw.params)
     else:
         cases = parse_cases(a.cases if a.cases is not None else ",".join(DEFAULT_CASES))

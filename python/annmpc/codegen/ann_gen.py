@@ -26,6 +26,7 @@ import numpy as np
 
 from ..control import features as feat
 from ..control.ann import N_CLASSES, ANNModel, minmax_gain_offset
+from .opcounts import OpCounts
 from .qformat import INT16_MAX, c_float, c_int, q_for_bound, qmpy32, sat16, shift32, to_fixed
 
 TANH_RANGE = 8.0          # tanh(8) = 1 - 2.3e-7: beyond it the table returns +-1
@@ -168,11 +169,8 @@ def float_ops(ctx: dict) -> dict:
     the total is checked against the instrumented host build in tests/test_budget.py).
     Worst-case path: every branch charged as taken. Conventions: a local is a register, an
     array element or a non-immediate constant is one load, a repeated MAC is one f32_mac."""
-    ops: dict = {}
-
-    def run(times: int, **mix) -> None:
-        for k, v in mix.items():
-            ops[k] = ops.get(k, 0) + times * v
+    ops = OpCounts()
+    run = ops.run
 
     run(1, call_return=1)
     _feature_ops(ctx, run, "f32")
@@ -196,7 +194,7 @@ def float_ops(ctx: dict) -> dict:
     run(1, f32_load=1, f32_mov=1)
     run(N_CLASSES - 1, f32_load=1, f32_cmp=1, f32_mov=2)                         # argmax (branch-free)
     run(1, f32_f2i=1)
-    return {k: v for k, v in ops.items() if v}
+    return ops.result()
 
 
 def _feature_ops(ctx: dict, run, t: str) -> None:
@@ -371,12 +369,9 @@ def fixed_ops(ctx: dict) -> dict:
     ann_fixed.c.j2 and annmpc_dense.h execute them (mixes = their ANNMPC_OPS annotations;
     checked against the instrumented host build). A repeated DMAC (two 16x16 MACs) is one
     q16_dmac, a repeated QMACL one q32_qmacl; annmpc_clamp32 is one clamp (MINL/MAXL)."""
-    ops: dict = {}
+    ops = OpCounts()
+    run = ops.run
     w16 = ctx["width"] == 16
-
-    def run(times: int, **mix) -> None:
-        for k, v in mix.items():
-            ops[k] = ops.get(k, 0) + times * v
 
     run(1, call_return=1)
     _feature_ops(ctx, run, "i32")
@@ -402,4 +397,4 @@ def fixed_ops(ctx: dict) -> dict:
             run(1, i32_store=1)
     run(1, i32_load=1)
     run(N_CLASSES - 1, i32_load=1, i32_cmp=1, branch_taken=1)                     # argmax (unrolled)
-    return {k: v for k, v in ops.items() if v}
+    return ops.result()

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..control.mpc import MPCModel, MPCOptions, switch_costs
 from ..physics.params import SystemParams
+from .opcounts import OpCounts
 from .qformat import c_float, c_int, q_for_bound, shift32, to_fixed
 
 INPUT_Q = 16
@@ -80,17 +81,6 @@ def float_context(p: SystemParams, opts: MPCOptions, prefix: str, model_L=None, 
     }
 
 
-class _Ops(dict):
-    """Op counts accumulated as ``run(times, op=n, ...)``."""
-
-    def run(self, times: int, **mix) -> None:
-        for k, v in mix.items():
-            self[k] = self.get(k, 0) + times * v
-
-    def result(self) -> dict:
-        return {k: v for k, v in self.items() if v}
-
-
 def float_ops(opts: MPCOptions) -> dict:
     """Cost-model operations of one ``step`` of the float FS-MPC, statement by statement as
     mpc_float.c.j2 executes them (mixes = its ANNMPC_OPS annotations; checked against the
@@ -101,7 +91,7 @@ def float_ops(opts: MPCOptions) -> dict:
     immediates (16-bit upper-half floats): each use is one load."""
     h = int(opts.horizon)
     lam = bool(getattr(opts, "lambda_u", 0.0))
-    ops = _Ops()
+    ops = OpCounts()
     ops.run(1, call_return=1, f32_load=6, f32_store=4, i32_store=1)  # inputs, state update, applied
     if opts.measured_io:
         ops.run(1, f32_load=2)
@@ -268,7 +258,7 @@ def fixed_ops(opts: MPCOptions) -> dict:
     range); both are static and assumed inlined."""
     h = int(opts.horizon)
     lam = bool(getattr(opts, "lambda_u", 0.0))
-    ops = _Ops()
+    ops = OpCounts()
     predict = {"q32_mul": 3, "i32_add": 3}
     cost = {"i32_shift": 4, "i32_add": 3, "q32_mul": 2}
     rotate = {"q32_mul": 4, "i32_add": 2}
@@ -281,11 +271,9 @@ def fixed_ops(opts: MPCOptions) -> dict:
         ops.run(1, i32_load=1)                                   # u0 = s->applied
     if opts.delay_comp:
         ops.run(1, table_lookup=4)                               # vector already applied
-        for _ in range(4):
-            ops.run(1, **predict)                                # x(k+1)
+        ops.run(4, **predict)                                    # x(k+1)
         ops.run(1, **rotate)                                     # vref(k+2)
-    for _ in range(h - 1):
-        ops.run(1, **rotate)                                     # target of each further level
+    ops.run(h - 1, **rotate)                                     # target of each further level
     for n in range(1, h + 1):
         nodes = 7 ** n
         ops.run(nodes, loop_iter=1, i32_load=2, **cost)          # vc' constants of vector l, cost
@@ -397,20 +385,21 @@ class FixedMPCEmulator:
         for _st, lv in self.stages[1:]:                              # hoisted, as the C
             targets.append(self._rot(lv["rot"], targets[-1]))
         J = None
+        xi, xv = xi.reshape(2, 1), xv.reshape(2, 1)                  # (alpha/beta, the level-1 axis)
         for (st, lv), tg in zip(self.stages, targets):
             n = lv["n"]
             lead = (2,) + (1,) * n                                   # scalars of the level, per axis
             if n > 1:
                 xi, xv, J = xi[..., None], xv[..., None], J[..., None]   # one axis per level
             io_n, tg_n = io.reshape(lead), tg.reshape(lead)
-            vc = self._pred(st, "vc", xi if n > 1 else xi.reshape(lead), xv if n > 1 else xv.reshape(lead), io_n)
+            vc = self._pred(st, "vc", xi, xv, io_n)
             j = self._cost(tg_n, vc, lv["e_shifts"], lv["sJ"])
             J = j if J is None else J + j
             if self.sw is not None:
                 J = J + (self.sw[u0] if n == 1 else self.sw)
             self._chk.append(J)
             if lv["inner"]:
-                xi = self._pred(st, "if", xi if n > 1 else xi.reshape(lead), xv if n > 1 else xv.reshape(lead), io_n)
+                xi = self._pred(st, "if", xi, xv, io_n)
                 xv = vc
         _check_int32(self._chk)
         flat = J.ravel()

@@ -101,10 +101,11 @@ def build(model: ANNModel, *, dtype: str = "float32", outputs=DEFAULT_OUTPUTS, m
     if "decision" in outputs:
         nodes.append(helper.make_node("ArgMax", ["logits"], ["decision"], axis=1, keepdims=0, name="argmax"))
         outs.append(helper.make_tensor_value_info("decision", TensorProto.INT64, ["batch"]))
+    doc = doc_string(model, outputs)
     graph = helper.make_graph(nodes, "annmpc_ann", [helper.make_tensor_value_info("x", elem, ["batch", model.inputs])],
-                              outs, initializer=inits, doc_string=doc_string(model, outputs))
+                              outs, initializer=inits, doc_string=doc)
     m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="annmpc",
-                          producer_version=__version__, doc_string=doc_string(model, outputs))
+                          producer_version=__version__, doc_string=doc)
     m.ir_version = IR_VERSION
     helper.set_model_props(m, metadata(model, outputs, dtype, model_sha256))
     onnx.checker.check_model(m, full_check=True)

@@ -357,6 +357,17 @@ class ANNController:
 PLANT_KEYS = (("Ts", "s"), ("L", "H"), ("C", "F"), ("Vdc", "V"), ("f", "Hz"))
 
 
+def plant_mismatch(declared: dict, actual) -> str | None:
+    """The first PLANT_KEYS entry on which ``actual`` (a dict, or SystemParams) differs from the
+    plant a network declares (relative 1e-9), or None. A key ``actual`` lacks counts as equal."""
+    get = actual.get if isinstance(actual, dict) else (lambda k, d: getattr(actual, k, d))
+    for key, _unit in PLANT_KEYS:
+        want, got = float(declared[key]), float(get(key, declared[key]))
+        if abs(want - got) > 1e-9 * max(abs(want), 1e-30):
+            return key
+    return None
+
+
 def check_use(model: ANNModel, params=None, *, computation_delay: bool | None = None,
               delay_flag: str = "--computation-delay", where: str = "") -> None:
     """Refuse to run a network where it was not trained for (one-line ConfigError): a network that
@@ -366,12 +377,12 @@ def check_use(model: ANNModel, params=None, *, computation_delay: bool | None = 
     from ..physics.units import fmt_si
     what = f"{where}: " if where else ""
     if params is not None and model.plant:
-        for key, unit in PLANT_KEYS:
-            want, got = float(model.plant[key]), float(getattr(params, key))
-            if abs(want - got) > 1e-9 * max(abs(want), 1e-30):
-                raise ConfigError(f"{what}the network was trained for {key} = {fmt_si(want, unit)}, not "
-                                  f"{fmt_si(got, unit)} (a {model.profile} network runs on its own plant: "
-                                  f"regenerate it for this one)")
+        key = plant_mismatch(model.plant, params)
+        if key is not None:
+            unit = dict(PLANT_KEYS)[key]
+            raise ConfigError(f"{what}the network was trained for {key} = {fmt_si(float(model.plant[key]), unit)}, "
+                              f"not {fmt_si(float(getattr(params, key)), unit)} (a {model.profile} network runs on "
+                              f"its own plant: regenerate it for this one)")
         rated = float(model.plant.get("Vref", params.Vref))
         if params.Vref > rated * (1 + 1e-9):
             raise ConfigError(f"{what}Vref = {params.Vref:g} V is above the rated {rated:g} V the network was "

@@ -117,7 +117,9 @@ class FeatureState:
     def __init__(self, features, dtype=float, one=1.0):
         self.features = tuple(features)
         self.dtype, self.one = dtype, one
-        self._sources = [source(f) for f in self.features]      # looked up once, not every step
+        # where each feature is in [x8 (8), prev (8), switch states (3)]: looked up once
+        offset = {"in": 0, "prev": 8, "applied": 16}
+        self._index = np.array([offset[k] + i for k, i in (source(f) for f in self.features)], dtype=np.intp)
         self.reset()
 
     @property
@@ -131,11 +133,8 @@ class FeatureState:
     def inputs(self, x8) -> np.ndarray:
         """The network inputs for this sample's measurements (does not advance the state)."""
         x8 = np.asarray(x8, dtype=self.dtype)[:8]
-        out = np.empty(len(self.features), dtype=self.dtype)
-        for j, (kind, i) in enumerate(self._sources):
-            out[j] = x8[i] if kind == "in" else (self.prev[i] if kind == "prev"
-                                                 else SWITCH_TABLE[self.applied, i] * self.one)
-        return out
+        S = (SWITCH_TABLE[self.applied] * self.one).astype(self.dtype)
+        return np.concatenate((x8, self.prev, S))[self._index]
 
     def advance(self, x8, decision: int) -> None:
         self.prev = np.asarray(x8, dtype=self.dtype)[:8].copy()

@@ -174,29 +174,23 @@ ROUND_CHECK_LOADS = ("R1", "open", "rect4")       # closed-loop THD reported aft
 ROUND_CHECK_T = 0.17                              # 0.07 s + 5 two-cycle windows at 50 Hz
 
 
-def _round_check(spec: HardwareSpec, model, conds) -> dict:
-    """Closed-loop steady-state THD of the network and of its expert on a few loads at the rated
-    reference (Python controllers, one-period delay): what each DAgger round buys."""
-    from ..control.mpc import FSMPC
-    from ..physics.simulate import run, thd_windows
-    out = {}
-    full = [c for c in conds if c.name.startswith("100%-")]
+def _check_conditions(conds) -> list:
+    """(load name, condition, THD windows) of the ROUND_CHECK_LOADS at the rated reference: where
+    the closed-loop THD of the network and of its expert shows what each DAgger round buys."""
+    by_name = {c.name: c for c in conds}
+    out = []
     for name in ROUND_CHECK_LOADS:
-        c = next((c for c in full if c.name == f"100%-{name}"), None)
-        if c is None:
-            continue
-        W = int((ROUND_CHECK_T - 0.07) * c.params.f / 2 + 1e-9)
-        row = {}
-        for who, ctl in (("ann", _ann(model)), ("expert", FSMPC(c.params, spec.expert()))):
-            r = run(c.params, c.load, ctl, ROUND_CHECK_T, computation_delay=True)
-            row[f"thd_{who}"] = float(np.mean(thd_windows(r, windows=W)))
-        out[name] = row
+        c = by_name.get(f"100%-{name}")
+        if c is not None:
+            out.append((name, c, int((ROUND_CHECK_T - 0.07) * c.params.f / 2 + 1e-9)))
     return out
 
 
-def _ann(model):
-    from ..control.ann import ANNController
-    return ANNController(model)
+def _closed_loop_thd(c, controller, windows: int) -> float:
+    """Steady-state THD of a Python controller on one condition, one-period delay."""
+    from ..physics.simulate import run, thd_windows
+    r = run(c.params, c.load, controller, ROUND_CHECK_T, computation_delay=True)
+    return float(np.mean(thd_windows(r, windows=windows)))
 
 
 def expert_dataset(spec: HardwareSpec, *, workers: int = 2, progress: bool = False):
@@ -214,6 +208,8 @@ def train_hardware(spec: HardwareSpec, *, workers: int = 2, progress: bool = Fal
     (ANNModel with its profile, expert, plant and provenance in place, report dict). ``dataset``:
     the expert's dataset (:func:`expert_dataset`) if already built, with the time it took in
     ``dataset_s`` (the pipeline caches it)."""
+    from ..control.ann import ANNController
+    from ..control.mpc import FSMPC
     from ..learn.dataset import Dataset
     from ..learn.train import TrainConfig, evaluate, train
     say = log or (lambda msg: None)
@@ -230,6 +226,8 @@ def train_hardware(spec: HardwareSpec, *, workers: int = 2, progress: bool = Fal
     X, y, cid, t = expert_ds.X, expert_ds.y, expert_ds.cond_id, expert_ds.t
     origin = np.zeros(len(y), dtype=np.int16)             # 0: the expert's trajectories, r: DAgger round r
     model = None
+    checks = _check_conditions(conds)
+    expert_thd = {name: _closed_loop_thd(c, FSMPC(c.params, spec.expert()), w) for name, c, w in checks}
     for r in range(spec.dagger_rounds + 1):
         if r > 0:
             tr0 = time.perf_counter()
@@ -263,7 +261,8 @@ def train_hardware(spec: HardwareSpec, *, workers: int = 2, progress: bool = Fal
         if r > 0:
             held = np.flatnonzero(np.isin(cid, te_c) & (origin > 0))
             info["test_accuracy_visited"] = evaluate(model, X[held], y[held])["accuracy"]
-        info["closed_loop"] = _round_check(spec, model, conds)
+        info["closed_loop"] = {name: {"thd_ann": _closed_loop_thd(c, ANNController(model), w),
+                                      "thd_expert": expert_thd[name]} for name, c, w in checks}
         rounds.append(info)
         say(f"train: round {r}: test accuracy {m['test_accuracy']:.4f}"
             + (f", on the states the network visits {info['test_accuracy_visited']:.4f}" if r > 0 else ""))

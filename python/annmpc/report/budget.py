@@ -447,13 +447,13 @@ def _miss_reason(row: dict, target: dict) -> str:
 def _check_model_plant(manifest: dict, fw: Path) -> None:
     """A network that declares its plant (hardware profile) must be budgeted with the firmware of
     that plant (the MPC rows are generated for the manifest's plant)."""
-    from ..control.ann import PLANT_KEYS
+    from ..control.ann import plant_mismatch
     declared = (manifest.get("model") or {}).get("plant")
     plant = manifest.get("plant") or {}
-    for key, _unit in PLANT_KEYS if declared else ():
-        if abs(float(declared[key]) - float(plant.get(key, declared[key]))) > 1e-9 * abs(float(declared[key])):
-            raise ConfigError(f"{fw}/manifest.json: its network was trained for {key} = {declared[key]:g}, the "
-                              f"firmware's plant has {plant.get(key)!r}: regenerate with `annmpc firmware`")
+    key = plant_mismatch(declared, plant) if declared else None
+    if key is not None:
+        raise ConfigError(f"{fw}/manifest.json: its network was trained for {key} = {declared[key]:g}, the "
+                          f"firmware's plant has {plant.get(key)!r}: regenerate with `annmpc firmware`")
 
 
 def collect(fw_dir, *, target: str = DEFAULT_TARGET, measure: bool = True, m4: bool = True,
@@ -506,7 +506,8 @@ def collect(fw_dir, *, target: str = DEFAULT_TARGET, measure: bool = True, m4: b
         t = tgt["target"]
         return {
             "schema": "annmpc.budget/1", "generator": f"annmpc {__version__}", "firmware": str(fw),
-            "manifest": {"generator_version": manifest.get("generator_version"), "model": manifest.get("model"),
+            "manifest": {"generator_version": manifest.get("generator_version"),
+                         "firmware_sha256": manifest.get("firmware_sha256"), "model": manifest.get("model"),
                          "plant": manifest.get("plant"), "mpc_options": manifest.get("mpc_options")},
             "target": {"name": t.get("name"), "cpu": t.get("cpu"), "clock_hz": t.get("clock_hz"),
                        "cost_model": tgt["_path"],

@@ -71,10 +71,13 @@ def parse_loads(text: str, params: SystemParams, t_end: float = 0.14) -> list:
     return out
 
 
-def envelope_loads(rated_R: float) -> str:
-    """The default --loads of a hardware firmware: across its training envelope (no load, rated
-    and light resistive loads, RL at power factor 0.9, a diode bridge), at the rated reference."""
+def envelope_loads(rated_R: float, omega: float) -> str:
+    """The default --loads of a hardware firmware: across its training envelope (learn.hardware:
+    no load, rated and light resistive loads, RL at its power factor, a diode bridge), at the
+    rated reference; ``omega`` the plant's fundamental [rad/s]."""
     import math
-    x = math.tan(math.acos(0.9)) * rated_R / (2 * math.pi * 50.0)
+
+    from ..learn.hardware import RL_PF
+    x = math.tan(math.acos(RL_PF)) * rated_R / omega
     return (f"open R={rated_R:g} R={3 * rated_R:g} R={30 * rated_R:g} rl={rated_R:g},{x:.4g} "
             f"rectifier={4 * rated_R:g},300u")

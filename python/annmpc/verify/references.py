@@ -46,11 +46,11 @@ class FloatANNReference(ANNController):
         return float_emulate(self.model, feat.build(self.model.features, X, applied), self.tanh)
 
 
-class FixedANNReference:
+class FixedANNReference(ANNController):
     """Bit-exact twin of a generated fixed-point ANN (``ann_gen.fixed_emulate``); integer inputs
-    (features that are switch states are 0 or 2^16, as the C's table gives them)."""
+    (features that are switch states are 0 or 2^16, as the C's table gives them). The controller
+    state machinery is ANNController's; the network is the generator's context, not a model."""
 
-    kind = "ann"
     takes_int = True
 
     def __init__(self, ctx: dict):
@@ -59,20 +59,12 @@ class FixedANNReference:
         self.state = feat.FeatureState(self.features, dtype=np.int64, one=Q16_ONE)
         self.reset()
 
-    def reset(self) -> None:
-        self.state.reset()
-        self.last_logits = None
-
     def step(self, xi) -> int:
-        from ..codegen.ann_gen import fixed_emulate
-        xi = np.asarray(xi, dtype=np.int64)[:8]
-        self.last_logits = fixed_emulate(self.ctx, self.state.inputs(xi)[None, :])[0]
-        u = int(np.argmax(self.last_logits))
-        self.state.advance(xi, u)
-        return u
+        return super().step(np.asarray(xi, dtype=np.int64)[:8])
 
-    def sync(self, u: int) -> None:
-        self.state.applied = int(u)
+    def _logits(self, inp):
+        from ..codegen.ann_gen import fixed_emulate
+        return fixed_emulate(self.ctx, inp[None, :])[0]
 
     def batch(self, Xi, applied=None) -> np.ndarray:
         from ..codegen.ann_gen import fixed_emulate
