@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from ..fileio import jsonable
-from .common import DEFAULT_FIRMWARE, UsageError
+from .common import DEFAULT_FIRMWARE, UsageError, add_firmware_arg
 
 DEFAULT_OUT = Path("build") / "budget"
 
@@ -19,8 +19,7 @@ def register(sub) -> None:
                                    "stack bytes, FS-MPC horizon 1-3 beside the ANN, instructions executed on an "
                                    "emulated Cortex-M4F, and the cost model's calibration against TI kernels. "
                                    "Writes report.md, budget.json and budget.png.")
-    b.add_argument("--firmware", type=Path, default=DEFAULT_FIRMWARE, metavar="DIR",
-                   help=f"folder with manifest.json (default {DEFAULT_FIRMWARE})")
+    add_firmware_arg(b, "folder with manifest.json", type=Path, default=DEFAULT_FIRMWARE)
     b.add_argument("--out", type=Path, default=DEFAULT_OUT, metavar="DIR", help=f"output folder (default {DEFAULT_OUT})")
     b.add_argument("--target", default="f28335", help="cost model: a name in codegen/targets/ or a .toml path")
     b.add_argument("--measured", type=Path, metavar="FILE.json",

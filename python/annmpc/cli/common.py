@@ -121,6 +121,12 @@ def plant_from_args(a, *, default_rotation: str | None = None):
     return params, load, case, t_end
 
 
+def add_firmware_arg(p, what: str = "generated firmware folder", **kw) -> None:
+    """``--firmware DIR`` (default DEFAULT_FIRMWARE), for the commands that read a generated folder."""
+    p.add_argument("--firmware", default=kw.pop("default", str(DEFAULT_FIRMWARE)), metavar="DIR",
+                   help=f"{what} (default {DEFAULT_FIRMWARE})", **kw)
+
+
 def add_mpc_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("FS-MPC options (all off by default = the paper's expert)")
     g.add_argument("--delay-comp", action="store_true",

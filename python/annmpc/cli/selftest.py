@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from ..errors import ConfigError
-from .common import DEFAULT_FIRMWARE, UsageError, add_pil_link_args, check_pil_link_args, print_json
+from .common import UsageError, add_firmware_arg, add_pil_link_args, check_pil_link_args, print_json
 
 
 def _targets(text: str) -> list:
@@ -105,8 +105,7 @@ def register(sub) -> None:
                                    "Cortex-M4F (clang + unicorn; cost = instructions), or on a PIL target over a "
                                    "serial port (its cycle hook: CPU cycles on the F28335). Reports per controller and "
                                    "target the mismatches and the cost of a step. Exit 1 on any mismatch.")
-    p.add_argument("--firmware", default=str(DEFAULT_FIRMWARE), metavar="DIR",
-                   help=f"generated firmware folder (default {DEFAULT_FIRMWARE})")
+    add_firmware_arg(p)
     p.add_argument("--targets", default="host,cortex-m4", help="comma-separated: host, cortex-m4, pil "
                                                               "(default host,cortex-m4)")
     p.add_argument("--port", help="serial port of the PIL target (with --targets pil)")
@@ -119,7 +118,6 @@ def register(sub) -> None:
                        description="Compile annmpc_pil_target.c for this machine (byte I/O on stdin/stdout) and "
                                    "serve it on a new pty, whose name is printed: point `annmpc sil --pil` or "
                                    "`annmpc selftest --targets pil --port` at it. Ctrl-C stops it.")
-    h.add_argument("--firmware", default=str(DEFAULT_FIRMWARE), metavar="DIR",
-                   help=f"generated firmware folder (default {DEFAULT_FIRMWARE})")
+    add_firmware_arg(h)
     h.set_defaults(func=cmd_pil_host)
 

@@ -9,7 +9,8 @@ from pathlib import Path
 
 from ..errors import ConfigError
 from ..fileio import jsonable
-from .common import DEFAULT_FIRMWARE, UsageError, add_pil_link_args, check_pil_link_args, int_in, print_json, si_arg
+from .common import (UsageError, add_firmware_arg, add_pil_link_args, check_pil_link_args, int_in, print_json,
+                     si_arg)
 
 
 def _pct(v, digits: int = 3) -> str:
@@ -190,8 +191,7 @@ def register(sub) -> None:
                                    "float design). Prints agreement, THD with C in the loop vs Python, steps/s. "
                                    "Exit status 1 on a hard failure (fixed-point C not bit-exact, or a float32 "
                                    "disagreement that is not a near tie).")
-    p.add_argument("--firmware", default=str(DEFAULT_FIRMWARE), metavar="DIR",
-                   help=f"generated firmware folder with manifest.json (default {DEFAULT_FIRMWARE})")
+    add_firmware_arg(p, "generated firmware folder with manifest.json")
     p.add_argument("--model", metavar="model.json",
                    help="the model the firmware was generated from (default: the one its manifest names)")
     p.add_argument("--cases",

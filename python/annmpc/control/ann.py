@@ -53,9 +53,7 @@ def feature_names(delay: bool) -> tuple:
 def with_previous(X) -> np.ndarray:
     """(N, F) rows of one run -> (N, 2F): each row, then the row before it (zeros at k = 0)."""
     X = np.asarray(X)
-    prev = np.zeros_like(X)
-    prev[1:] = X[:-1]
-    return np.concatenate((X, prev), axis=1)
+    return np.concatenate((X, feat.previous_rows(X)), axis=1)
 
 
 def minmax_gain_offset(x_min, x_max, y_min=-1.0, y_max=1.0):
@@ -135,7 +133,7 @@ class ANNModel:
     def needs_applied(self) -> bool:
         return feat.needs_applied(self.features)
 
-    # the paper's single-hidden-layer names (codegen and tests of that shape use them)
+    # the paper's single-hidden-layer names (a convenience for callers of that shape, e.g. the tests)
     def _single(self):
         if len(self.layers) != 2:
             raise AttributeError("W1/b1/W2/b2 exist for one-hidden-layer networks only")

@@ -66,6 +66,14 @@ def needs_applied(features) -> bool:
 SWITCH_TABLE = np.asarray(SWITCH_STATES, dtype=np.int64)     # (7, 3): [Sa Sb Sc] of each vector index
 
 
+def previous_rows(X) -> np.ndarray:
+    """Rows of one run shifted by one sample: row k holds row k-1 (zeros at k = 0)."""
+    X = np.asarray(X)
+    prev = np.zeros_like(X)
+    prev[1:] = X[:-1]
+    return prev
+
+
 def build(features, X8, applied=None, *, one=1.0) -> np.ndarray:
     """Network inputs of one run: ``X8`` (N, 8) rows of consecutive samples from reset, ``applied``
     (N,) the vector being applied at each sample (the controller's previous decision; needed only
@@ -84,8 +92,7 @@ def build(features, X8, applied=None, *, one=1.0) -> np.ndarray:
             cols.append(X8[:, i])
         elif kind == "prev":
             if prev is None:
-                prev = np.zeros_like(X8)
-                prev[1:] = X8[:-1]
+                prev = previous_rows(X8)
             cols.append(prev[:, i])
         else:
             if S is None:

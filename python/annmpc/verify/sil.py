@@ -118,9 +118,11 @@ def run_sil(fw: Firmware, cases: list, controllers: list, *, t_end: float | None
             r = run(params, case.load, python_reference(fw, kind, params, L_, C_), T, measure=adc, **sim_args)
             base[kind] = (r, _thd_stats(_thd_windows(r, thd_start=thd_start, windows=W)))
         if "ann" in kinds:            # the network's expert on the same plant: what the network imitates
-            from ..control.mpc import FSMPC
-            r = run(P["ann"], case.load, FSMPC(P["ann"], fw.mpc_options), T, measure=adc, **sim_args)
-            base["expert"] = (r, _thd_stats(_thd_windows(r, thd_start=thd_start, windows=W)))
+            if "fsmpc" in kinds and P["fsmpc"] == P["ann"] and L_ is None and C_ is None:
+                base["expert"] = base["fsmpc"]                   # that very run
+            else:
+                r = run(P["ann"], case.load, python_reference(fw, "fsmpc", P["ann"]), T, measure=adc, **sim_args)
+                base["expert"] = (r, _thd_stats(_thd_windows(r, thd_start=thd_start, windows=W)))
         for name in controllers:
             kind = fw.entry(name)["kind"]
             params = P[kind]
