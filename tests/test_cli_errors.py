@@ -67,3 +67,24 @@ def test_building_the_parser_imports_no_numpy():
 def test_every_command_has_help(cmd):
     p = run_cli(cmd, "--help")
     assert "usage:" in p.stdout and len(p.stdout) > 300
+
+
+def test_the_command_map_matches_what_the_modules_register():
+    """`main` builds only the module of the command on the line (start-up); the map it uses must
+    name every command, each with the module that really registers it."""
+    import importlib
+
+    from annmpc import cli
+    found = {}
+    for mod in cli.COMMAND_MODULES:
+        p = cli.Parser(prog="x")
+        sub = p.add_subparsers(dest="command")
+        importlib.import_module(f"annmpc.cli.{mod}").register(sub)
+        found.update({name: mod for name in sub.choices})
+    assert found == cli.COMMAND_MODULE
+    full = cli.build_parser()._subparsers._group_actions[0].choices
+    assert set(full) == set(found)
+    for name, mod in found.items():        # the partial parser holds the command, with the same options
+        part = cli.build_parser(name)._subparsers._group_actions[0].choices
+        assert name in part and set(part) <= {n for n, m in found.items() if m == mod}
+        assert part[name].format_help() == full[name].format_help()

@@ -242,3 +242,46 @@ def test_mpc_tracks_reference_on_resistive_load():
     late = res.t > 0.04
     err = np.abs(res.inputs[late, 2] + 1j * res.inputs[late, 3] - (res.inputs[late, 6] + 1j * res.inputs[late, 7]))
     assert err.mean() < 0.05 * c.params.Vref
+
+
+@pytest.mark.parametrize("opts", [MPCOptions(), MPCOptions(lambda_u=37.5), MPCOptions(measured_io=True),
+                                  MPCOptions(measured_io=True, lambda_u=1e6)])
+def test_scalar_step_is_the_array_form_bit_for_bit(opts):
+    """FSMPC.step's scalar form (horizon 1, no delay compensation) gives costs() exactly, bits
+    and the first-minimum choice, on random states over many magnitudes (some with zero
+    components); non-finite states take the array form."""
+    p = SystemParams(Ts=33e-6, L=1.7e-3, C=62e-6)
+    rng = np.random.default_rng(11)
+    c = FSMPC(p, opts)
+    assert c._scalar
+    for k in range(3000):
+        x = rng.standard_normal(8) * 10.0 ** rng.uniform(-3, 3.5)
+        if k % 10 == 0:
+            x[rng.integers(0, 8, size=4)] = 0.0
+        if k % 7 == 0:
+            c.reset()
+        applied, if_prev, vc_prev = c.applied, c.if_prev, c.vc_prev
+        u = c.step(x)
+        v_c = complex(x[2], x[3])
+        io = complex(x[4], x[5]) if opts.measured_io else io_estimate(c.model, if_prev, vc_prev, v_c)
+        J = costs(c.model, opts, complex(x[0], x[1]), v_c, io, complex(x[6], x[7]), applied)
+        assert np.asarray(c.last_costs).tobytes() == np.asarray(J).tobytes(), (k, x)
+        assert u == int(np.argmin(J))
+    for bad in (np.nan, np.inf):                  # the array form's semantics, not the scalar one's
+        c.reset()
+        x = np.full(8, 1.0)
+        x[2] = bad
+        with np.errstate(invalid="ignore", over="ignore"):
+            u = c.step(x)
+        assert isinstance(c.last_costs, np.ndarray) and u == int(np.argmin(c.last_costs))
+    assert not FSMPC(p, MPCOptions(delay_comp=True))._scalar and not FSMPC(p, MPCOptions(horizon=2))._scalar
+
+
+def test_scalar_step_ties_pick_the_first_minimum():
+    c = FSMPC(SystemParams())
+    b = c._b2V
+    c._b2V = (b[3], b[1], b[5], b[1], b[5], b[3], b[1])        # predictions repeat: costs tie exactly
+    target = c.model.a21 * 2.0 + c.model.a22 * 3.0 + b[1]        # vref on vector 1's prediction (io = 0)
+    J_u = c._scalar_step(2.0 + 0j, 3.0 + 0j, 0j, target)
+    J = c.last_costs
+    assert J[1] == J[3] == J[6] == min(J) and J_u == 1

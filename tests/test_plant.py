@@ -1,5 +1,6 @@
 """Plant checks against closed-form solutions."""
 import math
+import os
 
 import numpy as np
 import pytest
@@ -185,7 +186,8 @@ def test_expm_is_scipys_bit_for_bit(monkeypatch):
 
 def test_the_plant_does_not_import_scipy_linalg(tmp_path):
     """What keeps `annmpc simulate` quick: building and running a plant leaves the 0.2 s
-    scipy.linalg package unimported (a behaviour check, not a timing), and the exponentials
+    scipy.linalg package, and scipy's own __init__, unimported (a behaviour check, not a
+    timing); the version read from scipy's version.py is scipy.__version__'s; the exponentials
     computed that way, in a process that never imported scipy.linalg, are scipy.linalg.expm's
     bits (the in-process test above would reuse an already imported scipy.linalg)."""
     import subprocess
@@ -195,7 +197,9 @@ def test_the_plant_does_not_import_scipy_linalg(tmp_path):
     import scipy.linalg
 
     from annmpc.physics import discrete
-    if discrete._scipy_version() < discrete._KERNEL_MIN_SCIPY:
+    folder, version = discrete._scipy_dir()
+    assert (folder, version) == (os.path.dirname(scipy.__file__), discrete._version_tuple(scipy.__version__))
+    if version < discrete._KERNEL_MIN_SCIPY:
         pytest.skip(f"scipy {scipy.__version__}: the expm shortcut is off, scipy.linalg.expm is used")
     rng = np.random.default_rng(3)
     mats = [rng.standard_normal((n, n)) * s for n in (2, 3, 4, 5) for s in (1e-3, 0.5, 4.0, 40.0)]
@@ -211,9 +215,9 @@ def test_the_plant_does_not_import_scipy_linalg(tmp_path):
             f"mats = np.load({str(tmp_path / 'in.npy')!r}, allow_pickle=True)\n"
             f"np.save({str(tmp_path / 'out.npy')!r}, np.array([discrete.expm(m) for m in mats], dtype=object),"
             " allow_pickle=True)\n"
-            "print(discrete._kernel() is not None, 'scipy.linalg' in sys.modules)\n")
+            "print(discrete._kernel() is not None, 'scipy.linalg' in sys.modules, 'scipy' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["True", "False"]
+    assert out.stdout.split() == ["True", "False", "False"]
     got = np.load(tmp_path / "out.npy", allow_pickle=True)
     for a, e in zip(mats, got):
         assert np.array_equal(e, scipy.linalg.expm(a)), a

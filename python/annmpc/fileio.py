@@ -8,7 +8,6 @@ import contextlib
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 
 
@@ -18,6 +17,7 @@ def atomic_path(path, suffix: str | None = None):
 
     ``suffix`` defaults to the target's own (matplotlib and numpy pick formats by extension).
     """
+    import tempfile  # here, not at import: every command's start-up would pay for it
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix if suffix is None else suffix,

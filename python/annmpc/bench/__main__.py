@@ -42,48 +42,107 @@ def bench_simulate() -> dict:
 # Whole-process times measured on this project's machine at commit 036607a, before the package
 # layout (issue 14), with hyperfine (10 runs, 2 warm-ups): `python -c "import numpy"` 130.4 ms,
 # `annmpc --help` 469.8 ms, `annmpc simulate --case S1` 522.2 ms. Machines differ, so the goals
-# are ratios to a bare numpy import measured in the same run.
+# are ratios to a bare numpy import measured in the same run; the simulate goal is also measured
+# directly against that commit's code, run in the same way in the same session (see
+# _baseline_runner).
 STARTUP_BASELINE = {"numpy_import_s": 0.1304, "help_s": 0.4698, "simulate_s": 0.5222, "commit": "036607a"}
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _process_time(cmd: list, repeat: int = 7) -> float:
     """Median wall time of a whole process (the best of repeats would hide the machine's noise
     less fairly than the median; both runs of a ratio use the same estimator)."""
+    return _process_times({"x": cmd}, repeat)["x"]
+
+
+def _process_times(cmds: dict, repeat: int = 7) -> dict:
+    """Median wall time of each command, the commands interleaved round by round so that a slow
+    spell of a noisy machine falls on all of them alike; the first round warms the file cache."""
     import statistics
     import subprocess
-    times = []
-    for _ in range(repeat + 1):
-        t0 = time.perf_counter()
-        subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times[1:])                       # the first run warms the file cache
+    times: dict = {k: [] for k in cmds}
+    for i in range(repeat + 1):
+        for k, cmd in cmds.items():
+            t0 = time.perf_counter()
+            subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
+            if i:
+                times[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def _baseline_runner(tmp: Path):
+    """A script running `annmpc` as it was at STARTUP_BASELINE's commit (its python/ tree from
+    git, with this environment's interpreter and packages), or (None, why) without git history.
+    Both trees get their bytecode compiled first, so neither run pays for compiling its sources
+    (with PYTHONDONTWRITEBYTECODE set, as on this project's machines, nothing else would cache it)."""
+    import subprocess
+    commit = STARTUP_BASELINE["commit"]
+    try:
+        arch = subprocess.run(["git", "-C", str(ROOT), "archive", commit, "python/annmpc"],
+                              capture_output=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError) as e:
+        return None, f"commit {commit} not available ({type(e).__name__}): a clone without history?"
+    import io
+    import tarfile
+    with tarfile.open(fileobj=io.BytesIO(arch)) as tf:
+        tf.extractall(tmp, filter="data")
+    src = tmp / "python"
+    script = tmp / "annmpc_baseline.py"
+    script.write_text("import sys\n"
+                      f"sys.path.insert(0, {str(src)!r})\n"
+                      "import annmpc\n"
+                      f"assert annmpc.__file__.startswith({str(src)!r}), annmpc.__file__\n"
+                      "from annmpc.cli import main\n"
+                      "sys.exit(main())\n")
+    for tree in (src, ROOT / "python"):
+        subprocess.run([sys.executable, "-m", "compileall", "-q", str(tree)], stdout=subprocess.DEVNULL, check=True)
+    return script, None
 
 
 def bench_startup() -> dict:
     """Start-up cost as whole processes: `annmpc --help` <= 2 x a bare `python -c "import numpy"`;
-    `annmpc simulate --case S1` (0.14 s of FS-MPC at 25 us) <= half its ratio before the layout."""
+    `annmpc simulate --case S1` (0.14 s of FS-MPC at 25 us) <= half its time before the layout,
+    measured against that commit's code in the same session, and as a ratio to the numpy import
+    (<= half the ratio recorded at that commit)."""
+    import tempfile
     exe = str(Path(sys.executable).with_name("annmpc"))
-    t_np = _process_time([sys.executable, "-c", "import numpy"])
-    t_help = _process_time([exe, "--help"])
-    t_sim = _process_time([exe, "simulate", "--case", "S1"], repeat=5)
+    sim = [exe, "simulate", "--case", "S1"]
+    with tempfile.TemporaryDirectory(prefix="annmpc-bench-") as tmp:
+        script, why = _baseline_runner(Path(tmp))
+        cmds = {"numpy": [sys.executable, "-c", "import numpy"], "help": [exe, "--help"], "simulate": sim}
+        if script is not None:
+            cmds["baseline"] = [sys.executable, str(script), *sim[1:]]
+        t = _process_times(cmds, repeat=9)
     t_sci = _process_time([sys.executable, "-c", "import scipy.linalg"])
+    t_np, t_help, t_sim = t["numpy"], t["help"], t["simulate"]
     base = STARTUP_BASELINE
     sim_ratio, sim_ratio0 = t_sim / t_np, base["simulate_s"] / base["numpy_import_s"]
+    simulate = {"wall_s": t_sim, "numpy_import_s": t_np, "ratio_to_numpy_import": sim_ratio,
+                "before_layout_ratio": sim_ratio0, "goal_ratio": sim_ratio0 / 2,
+                "met_ratio_to_numpy_import": sim_ratio <= sim_ratio0 / 2}
+    if script is not None:
+        t_base = t["baseline"]
+        simulate.update({"baseline_commit": base["commit"], "baseline_wall_s": t_base,
+                         "baseline_ratio_to_numpy_import": t_base / t_np,
+                         "ratio_to_baseline": t_sim / t_base, "goal_ratio_to_baseline": 0.5,
+                         "met_ratio_to_baseline": t_sim / t_base <= 0.5})
+    else:
+        simulate["baseline_skipped"] = why
+    simulate["met"] = simulate["met_ratio_to_numpy_import"] and simulate.get("met_ratio_to_baseline", True)
+    simulate.update({"scipy_linalg_import_s": t_sci,
+                     "note": ("median of 9 interleaved runs, bytecode compiled for both trees; scipy.linalg's "
+                              "package import (scipy_linalg_import_s) is not part of the run: physics.discrete "
+                              "loads only scipy's expm kernel")})
     return {
         "startup_help": {"wall_s": t_help, "numpy_import_s": t_np, "ratio_to_numpy_import": t_help / t_np,
                          "goal_ratio": 2.0, "met": t_help / t_np <= 2.0,
                          "before_layout_ratio": base["help_s"] / base["numpy_import_s"]},
-        "startup_simulate_S1": {"wall_s": t_sim, "numpy_import_s": t_np, "ratio_to_numpy_import": sim_ratio,
-                                "before_layout_ratio": sim_ratio0, "goal_ratio": sim_ratio0 / 2,
-                                "met": sim_ratio <= sim_ratio0 / 2,
-                                "scipy_linalg_import_s": t_sci,
-                                "note": ("scipy.linalg's package import (scipy_linalg_import_s) is not part of the "
-                                         "run: physics.discrete loads only scipy's expm kernel")},
+        "startup_simulate_S1": simulate,
     }
 
 
 # python/annmpc/bench/__main__.py -> the project root is parents[3]; shared/ sits beside it
-REFERENCE = Path(__file__).resolve().parents[3].parent / "shared" / "reference" / "ann-mpc-dataset"
+REFERENCE = ROOT.parent / "shared" / "reference" / "ann-mpc-dataset"
 
 
 def _entry(d: dict) -> dict:

@@ -16,22 +16,34 @@ from .common import Parser
 # Modules that add subcommands (each defines ``register(subparsers)``), in help order.
 COMMAND_MODULES: tuple = ("simulate", "learn", "firmware", "reproduce", "sil", "selftest", "budget", "importing",
                           "exporting")
+# Which module registers each command: a command's start-up builds only its own module's parsers
+# (a test checks this map against what the modules register).
+COMMAND_MODULE: dict = {
+    "simulate": "simulate", "verify-expert": "simulate", "dataset": "learn", "train": "learn",
+    "firmware": "firmware", "reproduce": "reproduce", "sweep": "reproduce", "sil": "sil",
+    "selftest": "selftest", "pil-host": "selftest", "budget": "budget", "import": "importing",
+    "export": "exporting",
+}
 
 
-def build_parser() -> Parser:
+def build_parser(command: str | None = None) -> Parser:
+    """The whole parser, or with ``command`` (a known command name) only the parsers of the
+    module that registers it: what ``main`` builds when the command is on the line."""
     p = Parser(
         prog="annmpc",
         description="Neural-network MPC of a three-phase inverter with LC filter: simulate the plant, "
                     "run the paper's FS-MPC expert, train the MLP, generate embedded C and check it.")
     p.add_argument("--version", action="version", version=f"annmpc {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    for mod in COMMAND_MODULES:
+    mods = (COMMAND_MODULE[command],) if command in COMMAND_MODULE else COMMAND_MODULES
+    for mod in mods:
         importlib.import_module(f"{__name__}.{mod}").register(sub)
     return p
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv[0] if argv else None)
     a = parser.parse_args(argv)
     if not getattr(a, "func", None):
         parser.print_help()

@@ -31,6 +31,7 @@ the dataset, so they cannot disagree.
 """
 from __future__ import annotations
 
+import cmath
 import math
 import numbers
 from dataclasses import asdict, dataclass
@@ -198,6 +199,12 @@ class FSMPC:
         self.options = options
         self.model = MPCModel.from_params(params, L=model_L, C=model_C)
         self.name = "mpc"
+        # The one-step search without delay compensation, on Python scalars (see _scalar_step).
+        self._scalar = options.horizon == 1 and not options.delay_comp
+        m = self.model
+        self._b2V = tuple(m.b2 * v for v in m.vectors)
+        self._sw = tuple(tuple(float(c) for c in row) for row in switch_costs(options.lambda_u)) \
+            if options.lambda_u else None
         self.reset()
 
     def reset(self) -> None:
@@ -214,12 +221,38 @@ class FSMPC:
             io = complex(x[4], x[5])
         else:
             io = io_estimate(self.model, self.if_prev, self.vc_prev, v_c)
-        J = costs(self.model, self.options, i_f, v_c, io, vref, self.applied)
-        self.last_costs = J
-        u = int(np.argmin(J)) // N_VECTORS ** (self.options.horizon - 1)
+        if self._scalar and cmath.isfinite(i_f + v_c + io + vref):
+            u = self._scalar_step(i_f, v_c, io, vref)
+        else:
+            J = costs(self.model, self.options, i_f, v_c, io, vref, self.applied)
+            self.last_costs = J
+            u = int(np.argmin(J)) // N_VECTORS ** (self.options.horizon - 1)
         self.if_prev, self.vc_prev = i_f, v_c
         self.applied = u
         return u
+
+    def _scalar_step(self, i_f: complex, v_c: complex, io: complex, vref: complex) -> int:
+        """:func:`costs` and the first-minimum choice for horizon 1 without delay compensation,
+        on Python scalars: one closed-loop step costs a third of the array form's time.
+
+        The same values, bit for bit, for finite inputs: the operations are the array form's, in
+        its order (vc(k+1) = ((a21 if + a22 vc) + b2 V_j) + d2 io; e = vref - vc(k+1);
+        J_j = (Re e^2 + Im e^2) + sw), and each is exact whichever way it is evaluated: the
+        model constants are real, so a product of a real and a complex number is two rounded
+        real products (numpy's complex kernel, FMA or not, adds the exact zero products of the
+        promoted 0j), sums are component-wise and squares are x * x. Only the signs of zero
+        components may differ, and squares remove them. Non-finite inputs take the array form
+        (``step`` checks), so NaN and infinity keep numpy's semantics. A test compares both
+        forms on random states and options.
+        """
+        m = self.model
+        s = m.a21 * i_f + m.a22 * v_c
+        t = m.d2 * io
+        J = [(e := vref - ((s + bv) + t)).real * e.real + e.imag * e.imag for bv in self._b2V]
+        if self._sw is not None:
+            J = [c + w for c, w in zip(J, self._sw[self.applied])]
+        self.last_costs = J
+        return J.index(min(J))                   # the first minimum wins, as np.argmin (no NaN here)
 
     def sync(self, u: int) -> None:
         """The vector really applied, when another controller chose it (a SIL run): delay

@@ -29,24 +29,40 @@ _kernel_lock = threading.Lock()
 _kernel_cache: list = []
 
 
-def _scipy_version() -> tuple:
-    import scipy
+def _version_tuple(text: str) -> tuple:
     parts = []
-    for p in scipy.__version__.split(".")[:2]:
+    for p in text.split(".")[:2]:
         digits = "".join(ch for ch in p if ch.isdigit())
         parts.append(int(digits) if digits else 0)
     return tuple(parts)
 
 
+def _scipy_dir():
+    """(scipy's package folder, its version) without running scipy's ``__init__`` (which imports
+    subprocess and friends: about 10 ms), from the ``version = "..."`` line of its generated
+    ``version.py``; with the package imported when that file cannot be read that way."""
+    spec = importlib.machinery.PathFinder.find_spec("scipy")
+    if spec is not None and spec.origin:
+        folder = os.path.dirname(spec.origin)
+        try:
+            with open(os.path.join(folder, "version.py"), encoding="utf-8") as fh:
+                for line in fh:
+                    if line.startswith("version = ") and line.count('"') == 2:
+                        return folder, _version_tuple(line.split('"')[1])
+        except OSError:
+            pass
+    import scipy
+    return os.path.dirname(scipy.__file__), _version_tuple(scipy.__version__)
+
+
 def _load_kernel():
     """(pick_pade_structure, pade_UV_calc) of scipy's expm extension, or None."""
-    if _scipy_version() < _KERNEL_MIN_SCIPY:
+    folder, version = _scipy_dir()
+    if version < _KERNEL_MIN_SCIPY:
         return None
     mod = sys.modules.get(_KERNEL_NAME)
     if mod is None:
-        import scipy
-        spec = importlib.machinery.PathFinder.find_spec(
-            _KERNEL_NAME, [os.path.join(os.path.dirname(scipy.__file__), "linalg")])
+        spec = importlib.machinery.PathFinder.find_spec(_KERNEL_NAME, [os.path.join(folder, "linalg")])
         if spec is None or spec.loader is None:
             return None
         mod = importlib.util.module_from_spec(spec)

@@ -49,6 +49,9 @@ class LinearPlant:
         Phi, Gam = zoh_trajectory(A, B, params.Ts, self.n_sub)
         self._Phi = Phi                       # (n_sub, n, n)
         self._Gam = Gam[:, :, 0]              # (n_sub, n)
+        # The same matrices promoted to complex once, as numpy would promote them on every step
+        # against the complex state: the same values into the same kernels, so the same bits.
+        self._Phi_c, self._Gam_c, self._io_row_c = (a.astype(complex) for a in (Phi, self._Gam, self._io_row))
         self.reset()
 
     def reset(self) -> None:
@@ -56,7 +59,7 @@ class LinearPlant:
 
     def measure(self):
         """(if, vc, io) at the current sampling instant (complex)."""
-        return self.x[0], self.x[1], complex(self._io_row @ self.x)
+        return self.x[0], self.x[1], complex(self._io_row_c @ self.x)
 
     def set_filter_state(self, i_f: complex, v_c: complex) -> None:
         """Start from this filter state, the load's own state (an RL current) at rest: the state
@@ -66,9 +69,10 @@ class LinearPlant:
 
     def advance(self, vi: complex):
         """Apply vi for one Ts; returns (if, vc, io) arrays of length n_sub at t + j Ts/n_sub."""
-        traj = self._Phi @ self.x + self._Gam * vi          # (n_sub, n)
+        traj = self._Phi_c @ self.x                         # (n_sub, n)
+        traj += self._Gam_c * vi
         self.x = traj[-1].copy()
-        return traj[:, 0], traj[:, 1], traj @ self._io_row
+        return traj[:, 0], traj[:, 1], traj @ self._io_row_c
 
 
 class RectifierPlant:

@@ -76,14 +76,12 @@ def run(params: SystemParams, load: Load, controller, t_end: float = 0.14, *,
     ns = plant.n_sub
     t = np.arange(N) * params.Ts
     vref = reference(params, t)
+    vref_re, vref_im = vref.real.tolist(), vref.imag.tolist()      # Python floats: quicker per step
     inputs = np.empty((N, 8))
     decisions = np.empty(N, dtype=np.int64)
     applied = np.empty(N, dtype=np.int64)
-    if_f = np.empty(N * ns + 1, dtype=complex)
-    vc_f = np.empty_like(if_f)
-    io_f = np.empty_like(if_f)
     i0, v0, o0 = plant.measure()
-    if_f[0], vc_f[0], io_f[0] = i0, v0, o0
+    if_f, vc_f, io_f = [np.array([i0])], [np.array([v0])], [np.array([o0], dtype=complex)]   # per-step pieces
     pending = ZERO_VECTOR
     step_k = [int(math.ceil(t / params.Ts - 1e-9)) for t, _ld in steps]
     for k in range(N):
@@ -93,9 +91,8 @@ def run(params: SystemParams, load: Load, controller, t_end: float = 0.14, *,
             plant.set_filter_state(i_f, v_c)
             step_k.pop(0)
         i_f, v_c, i_o = plant.measure()
+        inputs[k] = (i_f.real, i_f.imag, v_c.real, v_c.imag, i_o.real, i_o.imag, vref_re[k], vref_im[k])
         x = inputs[k]
-        x[0], x[1], x[2], x[3] = i_f.real, i_f.imag, v_c.real, v_c.imag
-        x[4], x[5], x[6], x[7] = i_o.real, i_o.imag, vref[k].real, vref[k].imag
         seen = x if measure is None else measure(x)
         u = controller.step(seen)
         decisions[k] = u
@@ -103,11 +100,13 @@ def run(params: SystemParams, load: Load, controller, t_end: float = 0.14, *,
             u, pending = pending, u
         applied[k] = u
         a, b, c = plant.advance(V[u])
-        s = slice(k * ns + 1, (k + 1) * ns + 1)
-        if_f[s], vc_f[s], io_f[s] = a, b, c
+        if_f.append(a)
+        vc_f.append(b)
+        io_f.append(c)
         if progress is not None:
             progress(k, N)
     t_fine = np.arange(N * ns + 1) * (params.Ts / ns)
+    if_f, vc_f, io_f = (np.concatenate(w).astype(complex, copy=False) for w in (if_f, vc_f, io_f))
     return SimResult(params, load, t, inputs, decisions, applied, t_fine, if_f, vc_f, io_f)
 
 

@@ -13,13 +13,9 @@ learned and every controller faces the same reference.
 """
 from __future__ import annotations
 
-import csv
-import io
 import math
 import time
 from pathlib import Path
-
-from ..physics.conditions import TEST_CASES, get_condition
 
 THD_LIMIT = 8.0          # IEC 62040-3 limit for the output voltage of a UPS
 ALL_CONTROLLERS = ("mpc", "ann60", "ann70", "ann_paper", "c_ann_q16", "c_mpc_q32")
@@ -29,6 +25,7 @@ DEFAULT_CONTROLLERS = ("mpc", "ann60", "ann70", "c_ann_q16", "c_mpc_q32")
 def case_task(spec: dict) -> dict:
     """One (case, controller) simulation; module-level so any executor can pickle it."""
     from ..control.mpc import FSMPC
+    from ..physics.conditions import get_condition
     from ..physics.params import SystemParams
     from ..physics.simulate import run, summary
     c = get_condition(spec["case"])
@@ -96,6 +93,7 @@ def prepare_firmware(models: dict, fw_root: Path, controllers) -> None:
 
 # ------------------------------------------------------------------ tables and report
 def table(rows: list, controllers) -> list:
+    from ..physics.conditions import TEST_CASES
     by = {}
     for r in rows:
         by.setdefault(r["case"], {})[r["controller"]] = r
@@ -146,6 +144,9 @@ def honest_summary(tab: list, controllers) -> list:
 
 
 def write_outputs(out: Path, rows: list, controllers, meta: dict) -> dict:
+    import csv
+    import io
+
     from ..fileio import jsonable, write_json, write_text
     tab = table(rows, controllers)
     summary = honest_summary(tab, controllers)
