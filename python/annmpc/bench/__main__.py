@@ -128,7 +128,9 @@ def bench_startup() -> dict:
                          "met_ratio_to_baseline": t_sim / t_base <= 0.5})
     else:
         simulate["baseline_skipped"] = why
-    simulate["met"] = simulate["met_ratio_to_numpy_import"] and simulate.get("met_ratio_to_baseline", True)
+    # The criterion is half the old run's time: measured directly when the old code is
+    # at hand; the ratio to the numpy import (against the ratio recorded at that commit) otherwise.
+    simulate["met"] = simulate.get("met_ratio_to_baseline", simulate["met_ratio_to_numpy_import"])
     simulate.update({"scipy_linalg_import_s": t_sci,
                      "note": ("median of 9 interleaved runs, bytecode compiled for both trees; scipy.linalg's "
                               "package import (scipy_linalg_import_s) is not part of the run: physics.discrete "
