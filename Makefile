@@ -14,6 +14,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'
+	@# bytecode for the editable install, as pip writes it for a regular one: with
+	@# PYTHONDONTWRITEBYTECODE set (many containers) every command would compile its modules again
+	$(BIN)/python -m compileall -q python/annmpc > /dev/null
 	touch $(STAMP)
 
 MANIFEST := firmware_c/generated/manifest.json
