@@ -1,5 +1,9 @@
 """The hardware profile: a network for the firmware's own plant on the delay-compensated expert."""
 import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -64,6 +68,29 @@ def test_cache_keys_follow_what_the_network_depends_on():
     assert d == d0 and m != m0
     d, m = hardware_keys(HardwareSpec(P, dagger_rounds=2))
     assert d == d0 and m != m0
+
+
+def test_cache_keys_follow_the_code(monkeypatch, tmp_path):
+    """A change of the code that computes datasets and models (the expert, the plant, training)
+    changes every key, so a cache built by another version of it is never reused; the
+    fingerprint reads the physics, control and learn sources."""
+    from annmpc.learn import pipeline
+    d0, m0 = hardware_keys(HardwareSpec(P))
+    monkeypatch.setattr(pipeline, "code_fingerprint", lambda: "0" * 16)
+    d1, m1 = hardware_keys(HardwareSpec(P))
+    assert d1 != d0 and m1 != m0
+    monkeypatch.undo()
+    fp = pipeline.code_fingerprint()
+    for pkg in pipeline.FINGERPRINTED:                       # each fingerprinted folder holds sources
+        assert list((Path(pipeline.__file__).parents[1] / pkg).glob("*.py")), pkg
+    src = tmp_path / "annmpc"                                # an edited copy gives another fingerprint
+    shutil.copytree(Path(pipeline.__file__).parents[1], src, ignore=shutil.ignore_patterns("__pycache__"))
+    (src / "control" / "mpc.py").write_text((src / "control" / "mpc.py").read_text() + "\n# edited\n")
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import annmpc; "
+            "assert annmpc.__file__.startswith(sys.argv[1]); "
+            "from annmpc.learn.pipeline import code_fingerprint; print(code_fingerprint())")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() != fp and len(out.stdout.strip()) == 16
 
 
 def test_envelope_spans_the_plant():

@@ -1,10 +1,16 @@
 """Cached steps of the main flow: dataset -> model, keyed by content hash under a cache folder.
 
-The cache key of a dataset is the annmpc version and its conditions; of a model, the dataset's
-sha256 and the training configuration. A changed input gives a new key, never a stale hit.
+The cache key of a dataset is the annmpc version, the code that computes it and its conditions;
+of a model, the dataset's sha256, the code and the training configuration. "The code" is a
+fingerprint of the sources of the physics, control and learn subpackages (:func:`code_fingerprint`):
+the version string alone did not change when the expert or the plant did, and a cache built
+before such a change was reused as if it were current. A changed input or a changed computation
+gives a new key, never a stale hit; the price is a rebuild (about 80 s for the default network)
+after any edit of those sources.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import sys
@@ -13,8 +19,25 @@ from pathlib import Path
 
 from .. import __version__
 
+# The subpackages whose code decides what a cached dataset or model holds (the plant, the expert,
+# the features, the training); codegen, verify, report and cli only read them.
+FINGERPRINTED = ("physics", "control", "learn")
+
+
+@functools.cache
+def code_fingerprint() -> str:
+    """sha256 (16 hex digits) over the names and bytes of the FINGERPRINTED subpackages' sources."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for pkg in FINGERPRINTED:
+        for src in sorted((root / pkg).glob("*.py")):
+            h.update(f"{pkg}/{src.name}\n".encode())
+            h.update(src.read_bytes())
+    return h.hexdigest()[:16]
+
 
 def _key(obj) -> str:
+    obj = {**obj, "code": code_fingerprint()}
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
