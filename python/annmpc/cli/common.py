@@ -48,6 +48,11 @@ def int_in(lo: int, hi: int):
     return parse
 
 
+def comma_list(text) -> list:
+    """'a, b,,c' -> ['a', 'b', 'c']: the items of a comma-separated option, blanks dropped."""
+    return [x.strip() for x in str(text).split(",") if x.strip()]
+
+
 def print_json(obj) -> None:
     print(json.dumps(jsonable(obj), indent=2))
 

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .common import UsageError, print_json
+from .common import UsageError, comma_list, print_json
 
 
 def cmd_export(a) -> int:
     from ..codegen import onnx_export as ox
     from ..control.ann import load_model_file
     from ..fileio import write_bytes
-    outputs = tuple(o.strip() for o in a.outputs.split(",") if o.strip())
+    outputs = tuple(comma_list(a.outputs))
     mpath = Path(a.model)
     if not mpath.is_file():
         raise UsageError(f"model {mpath} not found")

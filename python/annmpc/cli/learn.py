@@ -6,7 +6,7 @@ import sys
 import time
 from pathlib import Path
 
-from .common import UsageError, int_in, print_json, si_arg
+from .common import UsageError, comma_list, int_in, print_json, si_arg
 
 
 def _progress_enabled(a) -> bool:
@@ -68,7 +68,7 @@ def cmd_dataset(a) -> int:
 # ---------------------------------------------------------------------------- train
 def _hidden_list(text: str) -> list:
     try:
-        hs = [int(x) for x in str(text).split(",") if x.strip()]
+        hs = [int(x) for x in comma_list(text)]
     except ValueError:
         raise UsageError(f"--hidden {text!r}: expected an integer or a comma-separated list (5,10,15)") from None
     if not hs or any(not 1 <= h <= 1024 for h in hs):

@@ -6,7 +6,7 @@ import time
 from pathlib import Path
 
 from .. import __version__
-from .common import DEFAULT_CACHE, UsageError, int_in, print_json
+from .common import DEFAULT_CACHE, UsageError, comma_list, int_in, print_json
 
 DEFAULT_OUT = Path("build") / "reproduce"
 
@@ -25,7 +25,7 @@ def cmd_reproduce(a) -> int:
     cases = parse_case_list(a.cases)
     if any(not c.startswith("S") for c in cases):
         raise UsageError("--cases takes Table III cases S1..S50")
-    controllers = tuple(x.strip() for x in a.controllers.split(",") if x.strip())
+    controllers = tuple(comma_list(a.controllers))
     bad = [c for c in controllers if c not in ALL_CONTROLLERS]
     if bad:
         raise UsageError(f"unknown controller(s) {', '.join(bad)} (choose from {', '.join(ALL_CONTROLLERS)})")

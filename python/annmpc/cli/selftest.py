@@ -8,12 +8,12 @@ import sys
 from pathlib import Path
 
 from ..errors import ConfigError
-from .common import UsageError, add_firmware_arg, add_pil_link_args, check_pil_link_args, print_json
+from .common import UsageError, add_firmware_arg, add_pil_link_args, check_pil_link_args, comma_list, print_json
 
 
 def _targets(text: str) -> list:
     from ..verify.selftest import TARGETS
-    out = [t.strip() for t in text.split(",") if t.strip()]
+    out = comma_list(text)
     bad = [t for t in out if t not in TARGETS]
     if bad or not out:
         raise UsageError(f"--targets: unknown target {', '.join(bad) or '(none)'} (have: {', '.join(TARGETS)})")
