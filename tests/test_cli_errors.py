@@ -88,3 +88,18 @@ def test_the_command_map_matches_what_the_modules_register():
         part = cli.build_parser(name)._subparsers._group_actions[0].choices
         assert name in part and set(part) <= {n for n, m in found.items() if m == mod}
         assert part[name].format_help() == full[name].format_help()
+
+
+@pytest.mark.parametrize("given, expect", [(None, "1"), ("3", "3")])
+def test_commands_default_blas_to_one_thread(given, expect):
+    """The commands set OPENBLAS_NUM_THREADS=1 before numpy loads (tiny matrices; a thread pool
+    only oversubscribes the dataset's workers), unless the user set it."""
+    import os
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if given is not None:
+        env["OPENBLAS_NUM_THREADS"] = given
+    code = ("import os, sys\nfrom annmpc.cli import main\n"
+            "try:\n    main(['--version'])\nexcept SystemExit:\n    pass\n"
+            "print('numpy' in sys.modules, os.environ['OPENBLAS_NUM_THREADS'])\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=env, check=True)
+    assert p.stdout.split()[-2:] == ["False", expect], p.stdout

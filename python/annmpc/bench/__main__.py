@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from .. import __version__
+from .. import __version__, single_threaded_blas
 
 
 def _timed(fn, repeat: int = 1):
@@ -276,6 +276,7 @@ BENCHES = [bench_startup, bench_simulate, bench_expert, bench_sil, bench_porting
 
 
 def main(argv=None) -> int:
+    single_threaded_blas()                   # as the commands run (before the benchmarks load numpy)
     ap = argparse.ArgumentParser(prog="python -m annmpc.bench", description=__doc__)
     ap.add_argument("--out", default="build/bench.json")
     ap.add_argument("--only", help="comma-separated benchmark function names")

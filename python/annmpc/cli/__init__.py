@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-from .. import __version__
+from .. import __version__, single_threaded_blas
 from ..errors import ConfigError
 from .common import Parser
 
@@ -42,6 +42,7 @@ def build_parser(command: str | None = None) -> Parser:
 
 
 def main(argv=None) -> int:
+    single_threaded_blas()
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(argv[0] if argv else None)
     a = parser.parse_args(argv)
