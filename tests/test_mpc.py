@@ -267,6 +267,15 @@ def test_scalar_step_is_the_array_form_bit_for_bit(opts):
         J = costs(c.model, opts, complex(x[0], x[1]), v_c, io, complex(x[6], x[7]), applied)
         assert np.asarray(c.last_costs).tobytes() == np.asarray(J).tobytes(), (k, x)
         assert u == int(np.argmin(J))
+    with np.errstate(over="ignore", invalid="ignore"):      # overflowing costs (inf)
+        for k in range(200):
+            x = rng.standard_normal(8) * 10.0 ** rng.uniform(150, 308)
+            c.reset()
+            u = c.step(x)
+            io = complex(x[4], x[5]) if opts.measured_io else io_estimate(c.model, 0j, 0j, complex(x[2], x[3]))
+            J = costs(c.model, opts, complex(x[0], x[1]), complex(x[2], x[3]), io, complex(x[6], x[7]), 6)
+            assert np.array_equal(np.asarray(c.last_costs), J, equal_nan=True), (k, x)
+            assert u == int(np.argmin(J))
     for bad in (np.nan, np.inf):                  # the array form's semantics, not the scalar one's
         c.reset()
         x = np.full(8, 1.0)

@@ -242,8 +242,9 @@ class FSMPC:
         real products (numpy's complex kernel, FMA or not, adds the exact zero products of the
         promoted 0j), sums are component-wise and squares are x * x. Only the signs of zero
         components may differ, and squares remove them. Non-finite inputs take the array form
-        (``step`` checks), so NaN and infinity keep numpy's semantics. A test compares both
-        forms on random states and options.
+        (``step`` checks); a cost that overflows (inputs near 1e154 and beyond) is inf in both
+        forms, and the choice is then np.argmin's. A test compares both forms on
+        random states and options, overflowing ones included.
         """
         m = self.model
         s = m.a21 * i_f + m.a22 * v_c
@@ -252,7 +253,9 @@ class FSMPC:
         if self._sw is not None:
             J = [c + w for c, w in zip(J, self._sw[self.applied])]
         self.last_costs = J
-        return J.index(min(J))                   # the first minimum wins, as np.argmin (no NaN here)
+        if math.isfinite(sum(J)):
+            return J.index(min(J))               # the first minimum wins, as np.argmin
+        return int(np.argmin(J))                 # overflow: as numpy orders inf (and NaN)
 
     def sync(self, u: int) -> None:
         """The vector really applied, when another controller chose it (a SIL run): delay
