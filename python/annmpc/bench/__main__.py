@@ -84,8 +84,8 @@ def _baseline_runner(tmp: Path):
         return None, f"commit {commit} not available ({type(e).__name__}): a clone without history?"
     import io
     import tarfile
-    with tarfile.open(fileobj=io.BytesIO(arch)) as tf:
-        tf.extractall(tmp, filter="data")
+    with tarfile.open(fileobj=io.BytesIO(arch)) as tf:     # our own history, but filtered where possible
+        tf.extractall(tmp, **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))
     src = tmp / "python"
     script = tmp / "annmpc_baseline.py"
     script.write_text("import sys\n"
