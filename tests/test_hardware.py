@@ -85,6 +85,7 @@ def test_cache_keys_follow_the_code(monkeypatch, tmp_path):
         assert list((Path(pipeline.__file__).parents[1] / pkg).glob("*.py")), pkg
     src = tmp_path / "annmpc"                                # an edited copy gives another fingerprint
     shutil.copytree(Path(pipeline.__file__).parents[1], src, ignore=shutil.ignore_patterns("__pycache__"))
+    (src / "learn" / ".#pipeline.py").symlink_to("nobody@host.1234:1")   # an editor's lock: ignored
     (src / "control" / "mpc.py").write_text((src / "control" / "mpc.py").read_text() + "\n# edited\n")
     code = ("import sys; sys.path.insert(0, sys.argv[1]); import annmpc; "
             "assert annmpc.__file__.startswith(sys.argv[1]); "

@@ -49,6 +49,18 @@ STARTUP_BASELINE = {"numpy_import_s": 0.1304, "help_s": 0.4698, "simulate_s": 0.
 ROOT = Path(__file__).resolve().parents[3]
 
 
+# Whether main() set OPENBLAS_NUM_THREADS itself: the start-up runs then get the user's
+# environment back (the old code and a bare numpy import as a user runs them; annmpc sets it).
+_BLAS_DEFAULTED = False
+
+
+def _user_env() -> dict:
+    env = dict(os.environ)
+    if _BLAS_DEFAULTED:
+        env.pop("OPENBLAS_NUM_THREADS", None)
+    return env
+
+
 def _process_time(cmd: list, repeat: int = 7) -> float:
     """Median wall time of a whole process (the best of repeats would hide the machine's noise
     less fairly than the median; both runs of a ratio use the same estimator)."""
@@ -64,7 +76,10 @@ def _process_times(cmds: dict, repeat: int = 7) -> dict:
     for i in range(repeat + 1):
         for k, cmd in cmds.items():
             t0 = time.perf_counter()
-            subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
+            p = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=_user_env(), check=False)
+            if p.returncode:
+                last = (p.stderr.decode(errors="replace").strip().splitlines() or ["no message"])[-1]
+                raise RuntimeError(f"{' '.join(map(str, cmd[-4:]))} failed (status {p.returncode}): {last}")
             if i:
                 times[k].append(time.perf_counter() - t0)
     return {k: statistics.median(v) for k, v in times.items()}
@@ -95,7 +110,9 @@ def _baseline_runner(tmp: Path):
                       "from annmpc.cli import main\n"
                       "sys.exit(main())\n")
     for tree in (src, ROOT / "python"):
-        subprocess.run([sys.executable, "-m", "compileall", "-q", str(tree)], stdout=subprocess.DEVNULL, check=True)
+        p = subprocess.run([sys.executable, "-m", "compileall", "-q", str(tree)], capture_output=True, check=False)
+        if p.returncode:
+            return None, f"could not compile the bytecode of {tree} (status {p.returncode})"
     return script, None
 
 
@@ -111,8 +128,12 @@ def bench_startup() -> dict:
         script, why = _baseline_runner(Path(tmp))
         cmds = {"numpy": [sys.executable, "-c", "import numpy"], "help": [exe, "--help"], "simulate": sim}
         if script is not None:
-            cmds["baseline"] = [sys.executable, str(script), *sim[1:]]
-        t = _process_times(cmds, repeat=9)
+            try:
+                t = _process_times({**cmds, "baseline": [sys.executable, str(script), *sim[1:]]}, repeat=9)
+            except RuntimeError as e:            # the old code no longer runs here: no direct ratio
+                script, why = None, f"the baseline run failed: {e}"
+        if script is None:
+            t = _process_times(cmds, repeat=9)
     t_sci = _process_time([sys.executable, "-c", "import scipy.linalg"])
     t_np, t_help, t_sim = t["numpy"], t["help"], t["simulate"]
     base = STARTUP_BASELINE
@@ -132,7 +153,8 @@ def bench_startup() -> dict:
     # at hand; the ratio to the numpy import (against the ratio recorded at that commit) otherwise.
     simulate["met"] = simulate.get("met_ratio_to_baseline", simulate["met_ratio_to_numpy_import"])
     simulate.update({"scipy_linalg_import_s": t_sci,
-                     "note": ("median of 9 interleaved runs, bytecode compiled for both trees; scipy.linalg's "
+                     "note": ("median of 9 interleaved runs, bytecode compiled for both trees, the environment as "
+                              "the user has it (annmpc sets OPENBLAS_NUM_THREADS itself); scipy.linalg's "
                               "package import (scipy_linalg_import_s) is not part of the run: physics.discrete "
                               "loads only scipy's expm kernel")})
     return {
@@ -276,7 +298,8 @@ BENCHES = [bench_startup, bench_simulate, bench_expert, bench_sil, bench_porting
 
 
 def main(argv=None) -> int:
-    single_threaded_blas()                   # as the commands run (before the benchmarks load numpy)
+    global _BLAS_DEFAULTED
+    _BLAS_DEFAULTED = single_threaded_blas()  # as the commands run (before the benchmarks load numpy)
     ap = argparse.ArgumentParser(prog="python -m annmpc.bench", description=__doc__)
     ap.add_argument("--out", default="build/bench.json")
     ap.add_argument("--only", help="comma-separated benchmark function names")

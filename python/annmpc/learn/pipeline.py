@@ -31,8 +31,14 @@ def code_fingerprint() -> str:
     h = hashlib.sha256()
     for pkg in FINGERPRINTED:
         for src in sorted((root / pkg).glob("*.py")):
+            if src.name.startswith("."):             # an editor's lock or backup file, not a module
+                continue
+            try:
+                data = src.read_bytes()
+            except OSError:                          # vanished or unreadable: not importable either
+                continue
             h.update(f"{pkg}/{src.name}\n".encode())
-            h.update(src.read_bytes())
+            h.update(data)
     return h.hexdigest()[:16]
 
 

@@ -41,6 +41,9 @@ def _scipy_dir():
     """(scipy's package folder, its version) without running scipy's ``__init__`` (which imports
     subprocess and friends: about 10 ms), from the ``version = "..."`` line of its generated
     ``version.py``; with the package imported when that file cannot be read that way."""
+    mod = sys.modules.get("scipy")
+    if mod is not None:                              # already imported: that one, whatever its finder
+        return os.path.dirname(mod.__file__), _version_tuple(mod.__version__)
     spec = importlib.machinery.PathFinder.find_spec("scipy")
     if spec is not None and spec.origin:
         folder = os.path.dirname(spec.origin)

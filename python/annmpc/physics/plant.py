@@ -2,8 +2,7 @@
 
 The inverter vector is constant over each controller period Ts. ``advance(vi)`` integrates one
 period and returns the waveform at ``n_sub`` evenly spaced points inside it (the last one at Ts),
-so metrics and plots see >= 10 points per Ts. The arrays are new on every call (``simulate.run``
-keeps them as they are).
+so metrics and plots see >= 10 points per Ts.
 
 Linear loads (open circuit, resistive, RL) are exact: ZOH of the (augmented) linear system via the
 block matrix exponential. The diode bridge is a switched linear model, see :class:`RectifierPlant`.

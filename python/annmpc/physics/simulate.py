@@ -80,8 +80,11 @@ def run(params: SystemParams, load: Load, controller, t_end: float = 0.14, *,
     inputs = np.empty((N, 8))
     decisions = np.empty(N, dtype=np.int64)
     applied = np.empty(N, dtype=np.int64)
+    if_f = np.empty(N * ns + 1, dtype=complex)
+    vc_f = np.empty_like(if_f)
+    io_f = np.empty_like(if_f)
     i0, v0, o0 = plant.measure()
-    if_f, vc_f, io_f = [np.array([i0])], [np.array([v0])], [np.array([o0], dtype=complex)]   # per-step pieces
+    if_f[0], vc_f[0], io_f[0] = i0, v0, o0
     pending = ZERO_VECTOR
     step_k = [int(math.ceil(t / params.Ts - 1e-9)) for t, _ld in steps]
     for k in range(N):
@@ -100,13 +103,11 @@ def run(params: SystemParams, load: Load, controller, t_end: float = 0.14, *,
             u, pending = pending, u
         applied[k] = u
         a, b, c = plant.advance(V[u])
-        if_f.append(a)
-        vc_f.append(b)
-        io_f.append(c)
+        j = k * ns + 1
+        if_f[j:j + ns], vc_f[j:j + ns], io_f[j:j + ns] = a, b, c
         if progress is not None:
             progress(k, N)
     t_fine = np.arange(N * ns + 1) * (params.Ts / ns)
-    if_f, vc_f, io_f = (np.concatenate(w).astype(complex, copy=False) for w in (if_f, vc_f, io_f))
     return SimResult(params, load, t, inputs, decisions, applied, t_fine, if_f, vc_f, io_f)
 
 
