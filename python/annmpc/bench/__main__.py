@@ -73,10 +73,11 @@ def _process_times(cmds: dict, repeat: int = 7) -> dict:
     import statistics
     import subprocess
     times: dict = {k: [] for k in cmds}
+    env = _user_env()
     for i in range(repeat + 1):
         for k, cmd in cmds.items():
             t0 = time.perf_counter()
-            p = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=_user_env(), check=False)
+            p = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, check=False)
             if p.returncode:
                 last = (p.stderr.decode(errors="replace").strip().splitlines() or ["no message"])[-1]
                 raise RuntimeError(f"{' '.join(map(str, cmd[-4:]))} failed (status {p.returncode}): {last}")

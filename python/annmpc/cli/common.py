@@ -16,6 +16,7 @@ from ..physics.units import parse_si
 DEFAULT_FIRMWARE = Path("firmware_c") / "generated"      # what `make firmware` writes and the checks read
 DEFAULT_CACHE = Path("build") / "cache"                   # datasets and models, by content key
 
+
 class UsageError(ConfigError):
     pass
 

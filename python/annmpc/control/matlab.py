@@ -333,7 +333,7 @@ def read_mat(path) -> MatlabNet:
         raise ConfigError(f"{where}: file not found")
     data = read_input(path)                     # read once: parsed and hashed
     try:
-        d = loadmat(BytesIO(data))           # no squeeze: an (S, 1) weight stays a matrix
+        d = loadmat(BytesIO(data))              # no squeeze: an (S, 1) weight stays a matrix
     except NotImplementedError:
         raise ConfigError(f"{where}: a -v7.3 (HDF5) .mat file; save it with save(..., '-v7') "
                           "(tools/export_for_annmpc.m does)") from None

@@ -219,7 +219,6 @@ def train_hardware(spec: HardwareSpec, *, workers: int = 2, progress: bool = Fal
         dataset = expert_dataset(spec, workers=workers, progress=progress)
         dataset_s = time.perf_counter() - t0
     expert_ds = dataset.select(spec.feature_names)
-    t_data = dataset_s
     tr_c, va_c, te_c = split_conditions(len(conds), spec.seed)
     cfg = TrainConfig(hidden=spec.hidden, seed=spec.seed)
     rounds = []
@@ -275,8 +274,8 @@ def train_hardware(spec: HardwareSpec, *, workers: int = 2, progress: bool = Fal
                                                    "val": [conds[i].name for i in va_c],
                                                    "test": [conds[i].name for i in te_c]},
                               "rounds": rounds, "expert_samples": int(expert_ds.n_samples),
-                              "dataset_s": t_data, "total_s": time.perf_counter() - t0}
-    report = {"test_accuracy": rounds[-1]["test_accuracy"], "rounds": rounds, "dataset_s": t_data,
+                              "dataset_s": dataset_s, "total_s": time.perf_counter() - t0}
+    report = {"test_accuracy": rounds[-1]["test_accuracy"], "rounds": rounds, "dataset_s": dataset_s,
               "total_s": time.perf_counter() - t0, "conditions": len(conds)}
     return model, report
 
