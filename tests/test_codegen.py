@@ -167,6 +167,31 @@ def test_tanh_lines_are_the_chords_and_the_float32_table_is_monotone_and_odd():
     assert np.max(np.abs(y - np.tanh(z.astype(np.float64)))) < ann_gen.tanh_table_error() + 1e-6
 
 
+def test_signed_float_table_is_the_odd_extension_bit_for_bit():
+    """The float C indexes one table over both signs (no abs, no sign select): row n + i is
+    segment i, row n - i = (-c_i, m_i). In float32 that is exactly sign(z) (c + m |u|) of the
+    half table, NaN and infinities included (the clamp sends NaN to +tanh(8))."""
+    n = ann_gen.TANH_SEGMENTS
+    half = ann_gen.tanh_lines_float()
+    signed = ann_gen.tanh_signed_lines_float()
+    assert signed.shape == (2 * n + 1, 2)
+    assert np.array_equal(signed[n:], half)
+    assert np.array_equal(signed[:n][::-1], np.stack([-half[1:, 0], half[1:, 1]], axis=1))
+    L = half.astype(np.float32)
+    rng = np.random.default_rng(3)
+    z = np.concatenate([np.linspace(-9, 9, 1_000_001), rng.normal(0, 3, 500_000), np.arange(-300, 301) / 32,
+                        [np.nan, np.inf, -np.inf, -0.0, 0.0]]).astype(np.float32)
+    with np.errstate(invalid="ignore"):
+        u = np.abs(z) * np.float32(32)
+        u = np.where(u < n, u, np.float32(n))
+        i = u.astype(np.int64)
+    y_half = L[i, 0] + u * L[i, 1]
+    y_half = np.where(z < 0, -y_half, y_half)
+    with np.errstate(invalid="ignore"):
+        y = ann_gen.tanh_interp_float(z, np.float32)
+    assert np.array_equal(y.view(np.int32), y_half.view(np.int32))
+
+
 def _recorded_inputs(n=100_000):
     """Closed-loop inputs of FS-MPC on a few operating points, plus random spread around them."""
     xs = []

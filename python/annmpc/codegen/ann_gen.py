@@ -78,17 +78,27 @@ def tanh_table_error() -> float:
     return float(np.max(np.abs(tanh_interp_float(x) - np.tanh(x))))
 
 
+def tanh_signed_lines_float() -> np.ndarray:
+    """The float C's table: rows for the segments -256 .. 256 of u = 32 z (row 256 + i for
+    segment i), row i = (c_i, m_i) and row -i = (-c_i, m_i), so that y = c + m u is odd in u
+    without an abs or a sign select: the C truncates u toward zero, and for u in (-(i + 1), -i]
+    -c_i + m_i u = -(c_i + m_i |u|) exactly (negation is exact and round-to-nearest symmetric)."""
+    lines = tanh_lines_float()
+    neg = np.stack([-lines[:0:-1, 0], lines[:0:-1, 1]], axis=1)
+    return np.concatenate([neg, lines])
+
+
 def tanh_interp_float(z, dtype=np.float64):
-    """The float table tanh, exactly as the C does it (in ``dtype``): u = min(|z| 32, 256)
-    (NaN -> 256; the C gets u = |z'| from weights scaled by 32, which is the same number),
-    i = trunc(u), y = c_i + m_i u."""
+    """The float table tanh, exactly as the C does it (in ``dtype``): u = 32 z clamped to
+    [-256, 256] (NaN -> 256; the C gets u from weights scaled by 32, which is the same number),
+    i = trunc(u), y = c_i + m_i u from the signed table (:func:`tanh_signed_lines_float`)."""
     z = np.asarray(z, dtype=dtype)
-    lines = tanh_lines_float().astype(dtype)
-    u = np.abs(z) * dtype(2 ** TANH_STEP_LOG2)
+    lines = tanh_signed_lines_float().astype(dtype)
+    u = z * dtype(2 ** TANH_STEP_LOG2)
     u = np.where(u < TANH_SEGMENTS, u, dtype(TANH_SEGMENTS))
-    idx = u.astype(np.int64)
-    y = lines[idx, 0] + u * lines[idx, 1]
-    return np.where(z < 0, -y, y).astype(dtype)
+    u = np.where(u > -TANH_SEGMENTS, u, dtype(-TANH_SEGMENTS))
+    idx = u.astype(np.int64) + TANH_SEGMENTS
+    return (lines[idx, 0] + u * lines[idx, 1]).astype(dtype)
 
 
 def input_ranges(model: ANNModel, margin: float = 2.0) -> np.ndarray:
@@ -128,9 +138,14 @@ def float_context(model: ANNModel, prefix: str, tanh: str = "table") -> dict:
     if tanh not in ("table", "libm"):
         raise ValueError("tanh must be 'table' or 'libm'")
     ctx = _common(model, prefix, "float32")
+    # the caller's inputs are the network's, in order and of even count: layer 1 reads them in place
+    ctx["inputs_in_place"] = (ctx["n_in_pad"] == ctx["n_in"] and
+                              all(f["src"] == "in" and f["index"] == f["slot"] for f in ctx["features"]))
     layers = []
     for k, (W, b, act) in enumerate(folded_layers(model), start=1):
         L = _layer_frame(k, len(model.layers), W.shape[0], W.shape[1], act)
+        if k == 1 and ctx["inputs_in_place"]:
+            L["src"] = "in"
         # the table works in steps of 1/32: a layer feeding it gets its weights scaled by 32
         # (logsig's tanh(z / 2): by 16), a power of two, so its sums are exactly 32 z
         L["scale"] = (2 ** TANH_STEP_LOG2 // (2 if act == "logsig" else 1)
@@ -139,7 +154,7 @@ def float_context(model: ANNModel, prefix: str, tanh: str = "table") -> dict:
         L["b"] = [c_float(v) for v in b * L["scale"]]
         layers.append(L)
     ctx.update({"tanh": tanh, "layers": layers,
-                "tanh_lines": [f"{{ {c_float(c)}, {c_float(m)} }}" for c, m in tanh_lines_float()],
+                "tanh_lines": [f"{{ {c_float(c)}, {c_float(m)} }}" for c, m in tanh_signed_lines_float()],
                 "tanh_steps": 2 ** TANH_STEP_LOG2, "tanh_max_error": tanh_table_error()})
     ctx["ops"] = float_ops(ctx)
     return ctx
@@ -181,7 +196,7 @@ def float_ops(ctx: dict) -> dict:
         run(L["rows"], f32_store=1)
         if L["act"] in ("tanh", "logsig"):
             if ctx["tanh"] == "table":
-                run(L["rows"], f32_abs=2, f32_cmp=2, f32_f2i=1, table_lookup=1, f32_load=1,
+                run(L["rows"], f32_cmp=2, f32_f2i=1, table_lookup=1, f32_load=1,
                     f32_mac=1)                                                   # table_tanh (branch-free)
                 if L["act"] == "logsig":
                     run(L["rows"], f32_mul=1, f32_add=1)                         # 0.5 + 0.5 tanh
@@ -200,7 +215,7 @@ def float_ops(ctx: dict) -> dict:
 def _feature_ops(ctx: dict, run, t: str) -> None:
     """Building the network inputs and remembering what the next step needs (every variant)."""
     ld, st = f"{t}_load", f"{t}_store"
-    for f in ctx["features"]:
+    for f in ([] if ctx.get("inputs_in_place") else ctx["features"]):
         if f["src"] == "applied":
             run(1, table_lookup=1, **{st: 1})                                    # SWITCH_STATE[applied][leg]
         elif t == "f32":

@@ -162,7 +162,8 @@ def const_tables(ctx: dict) -> list:
         if ctx["needs_applied"]:
             t.append(("SWITCH_STATE", wt, 21))
         if not f or ctx.get("tanh") == "table":
-            t.append(("TANH_LINE", wt, 2 * (seg + 1)))          # (c, m) per segment + the clamp row
+            # (c, m) per segment + the clamp row; the float table covers both signs
+            t.append(("TANH_LINE", wt, 2 * ((2 * seg + 1) if f else (seg + 1))))
         return t
     f32 = ctx["arithmetic"] == "float32"
     sw = [("SW_COST" if f32 else "SW_Q", "float" if f32 else "int32_t", 49)] if ctx.get("lambda_u") else []
