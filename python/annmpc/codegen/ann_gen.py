@@ -49,11 +49,43 @@ def fold_scaling(model: ANNModel):
     return W * g[None, :], model.layers[0].b + W @ o
 
 
+def logit_reference_row(W: np.ndarray) -> int:
+    """The output row subtracted from every row (see :func:`folded_layers`): the one that keeps
+    the differences smallest (max |W - W_r|, the first on ties), i.e. the fixed-point weights'
+    and the float32 sums' magnitudes."""
+    return int(np.argmin([np.abs(W - W[r]).max() for r in range(W.shape[0])]))
+
+
 def folded_layers(model: ANNModel) -> list:
-    """[(W, b, activation)] with the input scaling folded into the first layer."""
+    """[(W, b, activation)] with the input scaling folded into the first layer and, the output
+    being linear logits whose argmax is the decision, the reference row r subtracted from every
+    output row: logit_k - logit_r has the same argmax (first maximum included), and row r becomes
+    exactly zero, a dot product the C does not compute (logit r = 0)."""
     W1, b1 = fold_scaling(model)
     out = [(W1, b1, model.layers[0].activation)]
-    return out + [(L.W, L.b, L.activation) for L in model.layers[1:]]
+    out += [(L.W, L.b, L.activation) for L in model.layers[1:]]
+    W, b, act = out[-1]
+    if act == "linear":
+        r = logit_reference_row(W)
+        out[-1] = (W - W[r], b - b[r], act)
+    return out
+
+
+def zero_rows(W: np.ndarray, b: np.ndarray) -> list:
+    """Rows whose weights and bias are all zero (the reference logit): not computed, 0."""
+    return [j for j in range(W.shape[0]) if not np.any(W[j]) and b[j] == 0]
+
+
+def _skip_zero_rows(L: dict, W: np.ndarray, b: np.ndarray) -> None:
+    """The output layer's zero rows are not stored or computed: L["wrow"][j] is row j's index
+    in the emitted table (None: logit j = 0)."""
+    z = zero_rows(W, b) if L["last"] else []
+    L["zero_rows"] = z
+    L["wrow"], k = [], 0
+    for j in range(W.shape[0]):
+        L["wrow"].append(None if j in z else k)
+        k += j not in z
+    L["rows_stored"] = k
 
 
 def tanh_table_float() -> np.ndarray:
@@ -150,9 +182,12 @@ def float_context(model: ANNModel, prefix: str, tanh: str = "table") -> dict:
         # (logsig's tanh(z / 2): by 16), a power of two, so its sums are exactly 32 z
         L["scale"] = (2 ** TANH_STEP_LOG2 // (2 if act == "logsig" else 1)
                       if tanh == "table" and act in ("tanh", "logsig") else 1)
-        L["w"] = [[c_float(v) for v in row] for row in _pad_rows(W) * L["scale"]]
-        L["b"] = [c_float(v) for v in b * L["scale"]]
+        _skip_zero_rows(L, W, b)
+        keep = [j for j in range(W.shape[0]) if L["wrow"][j] is not None]
+        L["w"] = [[c_float(v) for v in row] for row in (_pad_rows(W) * L["scale"])[keep]]
+        L["b"] = [c_float(v) for v in (b * L["scale"])[keep]]
         layers.append(L)
+    ctx["logit_reference"] = layers[-1]["zero_rows"][0] if layers[-1]["zero_rows"] else None
     ctx.update({"tanh": tanh, "layers": layers,
                 "tanh_lines": [f"{{ {c_float(c)}, {c_float(m)} }}" for c, m in tanh_signed_lines_float()],
                 "tanh_steps": 2 ** TANH_STEP_LOG2, "tanh_max_error": tanh_table_error()})
@@ -173,8 +208,10 @@ def float_emulate(model: ANNModel, X, tanh: str = "table", dtype=np.float64):
     """Logits of the generated float controller's arithmetic for network inputs X (..., n_in)
     (``dtype`` float64 = the Python float reference of the generated code)."""
     a = np.asarray(X, dtype=dtype)
-    for W, b, act in folded_layers(model):
+    layers = folded_layers(model)
+    for W, b, act in layers:
         a = _act_float(act, a @ W.T.astype(dtype) + b.astype(dtype), tanh, dtype)
+    a[..., zero_rows(*layers[-1][:2])] = 0.0      # not computed: exactly 0 (0 x inf would be NaN)
     return a
 
 
@@ -190,10 +227,11 @@ def float_ops(ctx: dict) -> dict:
     run(1, call_return=1)
     _feature_ops(ctx, run, "f32")
     for L in ctx["layers"]:
-        n = L["cols_pad"]
-        run(L["rows"], ptr_load=1, f32_load=1, f32_mov=3, rpt_setup=1, f32_add=3)  # annmpc_dot_f32 set-up
-        run(L["rows"] * n, f32_mac=1)                                            # RPT || MACF32
-        run(L["rows"], f32_store=1)
+        n, r = L["cols_pad"], L["rows_stored"]
+        run(r, ptr_load=1, f32_load=1, f32_mov=3, rpt_setup=1, f32_add=3)       # annmpc_dot_f32 set-up
+        run(r * n, f32_mac=1)                                                    # RPT || MACF32
+        run(r, f32_store=1)
+        run(len(L["zero_rows"]), f32_mov=1, f32_store=1)                         # the reference logit: 0
         if L["act"] in ("tanh", "logsig"):
             if ctx["tanh"] == "table":
                 run(L["rows"], f32_cmp=2, f32_f2i=1, table_lookup=1, f32_load=1,
@@ -276,8 +314,10 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0)
             q_next, b_next = qo, bz
         else:
             q_next, b_next = qa, bz
-        L["w"] = [[c_int(v, bits) for v in row] for row in L["w_int"]]
-        L["b"] = [c_int(v) for v in L["b_int"]]
+        _skip_zero_rows(L, W, b)
+        keep = [j for j in range(W.shape[0]) if L["wrow"][j] is not None]
+        L["w"] = [[c_int(v, bits) for v in row] for row in L["w_int"][keep]]
+        L["b"] = [c_int(v) for v in L["b_int"][keep]]
         layers.append(L)
         q_in = np.full(W.shape[0], q_next, dtype=int)
         b_in = np.full(W.shape[0], b_next)
@@ -292,6 +332,7 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0)
                          "the declared input range are too large for this width)")
     ctx["qz"] = qz
     ctx["layers"] = layers
+    ctx["logit_reference"] = layers[-1]["zero_rows"][0] if layers[-1]["zero_rows"] else None
     ctx["qa_out"] = layers[-1]["qa"]
     tab = tanh_table_float()
     ctx["tanh_int"] = (np.minimum(to_fixed(tab, qh, 17), INT16_MAX) if width == 16 else to_fixed(tab, qh))
@@ -391,7 +432,8 @@ def fixed_ops(ctx: dict) -> dict:
     run(1, call_return=1)
     _feature_ops(ctx, run, "i32")
     for L in ctx["layers"]:
-        n, r = L["cols_pad"], L["rows"]
+        n, r = L["cols_pad"], L["rows_stored"]
+        run(len(L["zero_rows"]), i32_mov=1, i32_store=1)                         # the reference logit: 0
         if w16:
             run(r, ptr_load=1, i32_load=1, i32_mov=1, rpt_setup=1, i32_add=1)   # annmpc_dot_q16 set-up
             run(r * n // 2, q16_dmac=1)                                           # RPT || DMAC

@@ -39,8 +39,9 @@ def _state_fields(ctx: dict) -> list:
     f = ctx["arithmetic"] == "float32"
     num = "float" if f else "int32_t"
     if ctx["kind"] == "ann":
+        ref = ctx.get("logit_reference")
         fields = [{"decl": f"{num} logits[ANNMPC_N_VECTORS]", "comment": "debug: last logits" +
-                   ("" if f else f" (Q{ctx['qa_out']})")}]
+                   ("" if ref is None else f" minus logit {ref}") + ("" if f else f" (Q{ctx['qa_out']})")}]
         if ctx["needs_prev"]:
             fields.append({"decl": f"{num} prev[ANNMPC_N_INPUTS]", "comment": "inputs of the previous sample"})
         if ctx["needs_applied"]:

@@ -158,7 +158,8 @@ def const_tables(ctx: dict) -> list:
         wt = "float" if f else ("int16_t" if ctx["width"] == 16 else "int32_t")
         t = [] if f else [("IN_MAX", "int32_t", ctx["n_in"])]
         for L in ctx["layers"]:
-            t += [(f"W{L['k']}", wt, L["rows"] * L["cols_pad"]), (f"B{L['k']}", "float" if f else "int32_t", L["rows"])]
+            r = L.get("rows_stored", L["rows"])
+            t += [(f"W{L['k']}", wt, r * L["cols_pad"]), (f"B{L['k']}", "float" if f else "int32_t", r)]
         if ctx["needs_applied"]:
             t.append(("SWITCH_STATE", wt, 21))
         if not f or ctx.get("tanh") == "table":
@@ -228,7 +229,8 @@ def pseudo_counts(ctx: dict) -> dict:
         inline = 0
         table = not f or ctx.get("tanh") == "table"
         for L in ctx["layers"]:
-            rom += L["rows"] * (L["cols_pad"] // 2 if per_pair else L["cols_pad"]) + L["rows"]
+            r = L.get("rows_stored", L["rows"])                   # the reference logit is not computed
+            rom += r * (L["cols_pad"] // 2 if per_pair else L["cols_pad"]) + r
             if L["act"] in ("tanh", "logsig") and table:
                 rom += 2 * L["rows"]
                 inline += L["rows"]

@@ -253,7 +253,9 @@ def _analyse(res: LockstepResult, X: np.ndarray, applied: np.ndarray, ref, fref)
         bound = ann_logit_bounds(model, Xm, ref.tanh)
         err = np.abs(res.dbg_c - res.dbg_ref)
         st["logit_err_max"] = float(err.max()) if n else 0.0
-        st["logit_bound_ratio_max"] = float((err / bound).max()) if n else 0.0
+        # a zero bound (the reference logit, exactly 0 in both) with a zero error counts as ratio 0
+        ratio = np.divide(err, bound, out=np.where(err > 0, np.inf, 0.0), where=bound > 0)
+        st["logit_bound_ratio_max"] = float(ratio.max()) if n else 0.0
         st["logits_within_bound"] = bool(np.all(err <= bound))
         ks = np.flatnonzero(~agree)
         near = 0
