@@ -428,8 +428,8 @@ def _miss_reason(row: dict, target: dict) -> str:
     why = []
     if row["kind"] == "ann":
         c = row["_ctx"]
-        macs = sum(L["rows"] * L["cols_pad"] for L in c["layers"])
-        rows = sum(L["rows"] for L in c["layers"])
+        macs = sum(L.get("rows_stored", L["rows"]) * L["cols_pad"] for L in c["layers"])
+        rows = sum(L.get("rows_stored", L["rows"]) for L in c["layers"])
         why.append(f"{macs} padded multiply-accumulates in {rows} dot products (network {c['shape']}): a smaller "
                    f"network, or fewer inputs, is what reduces them")
     if "f32_tanh_libm" in ops:
