@@ -100,7 +100,7 @@ static inline int32_t annmpc_dot_q32(const int32_t *w, const int32_t *x, uint16_
     int32_t acc = bias;
     uint16_t i;
     /* counted as the C28x assembly routine executes it (the budget estimates the C28x build) */
-    ANNMPC_OPS("call_return i32_load rom ptr_load i32_mov*3 rpt_setup i32_add*2");
+    ANNMPC_OPS("call_return i32_load rom ptr_load i32_mov*3 rpt_setup_reg i32_add*2");
     for (i = 0u; i < n; i++) {
         ANNMPC_OPS("q32_qmacl rom");
         acc += annmpc_qmpy32(w[i], x[i], 32);

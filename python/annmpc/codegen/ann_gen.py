@@ -438,7 +438,7 @@ def fixed_ops(ctx: dict) -> dict:
             run(r, ptr_load=1, i32_load=1, i32_mov=1, rpt_setup=1, i32_add=1)   # annmpc_dot_q16 set-up
             run(r * n // 2, q16_dmac=1)                                           # RPT || DMAC
         else:
-            run(r, call_return=1, i32_load=1, ptr_load=1, i32_mov=3, rpt_setup=1, i32_add=2)  # _asm + bias
+            run(r, call_return=1, i32_load=1, ptr_load=1, i32_mov=3, rpt_setup_reg=1, i32_add=2)  # _asm + bias
             run(r * n, q32_qmacl=1)                                               # RPT || QMACL
         if L["act"] in ("tanh", "logsig"):
             run(r, i32_shift=1, i32_store=1)                                      # >> into the table's Q, store

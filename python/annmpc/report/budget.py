@@ -142,7 +142,8 @@ def calibrate(target: dict) -> list:
                     "formula": c.get("formula", ""), "source": c.get("source", ""),
                     "best": cost["best"], "mean": cost["mean"], "worst": cost["worst"], "basis": basis,
                     "estimate": est, "error_percent": err, "within_20": abs(err) <= 20.0 + 1e-9,
-                    "covered": covered, "reason": CALIBRATION_NOT_COVERED.get(name, "")})
+                    "covered": covered, "conflicts_with": c.get("conflicts_with"),
+                    "reason": CALIBRATION_NOT_COVERED.get(name, "") or (c.get("conflict", "") if abs(err) > 20.0 else "")})
     return out
 
 
@@ -315,8 +316,11 @@ ASSUMPTIONS = (
     "f32_mac = [1, 2] cycles per tap, 2 being TI's measured FIR_f32 slope; RPT || DMAC (q16) at 1 cycle "
     "per two taps (FIR16 slope); RPT || QMACL (q32, annmpc_c28x_dot_q32.asm, one call per row) at 1 "
     "cycle per tap (FIR32 slope); per row one pointer load (the activations), the accumulator set-up "
-    "and the join of the two accumulators. Check the cl2000 listing (-k): RPT || MACF32 / DMAC in every "
-    "row, no reload of the weight pointer between rows; otherwise these figures do not apply.",
+    "and the join of the two accumulators. The compiled loops have constant trip counts (RPT #n-1, 1 "
+    "cycle); the q32 routine gets n in a register (RPT AR0, 4 cycles, rpt_setup_reg). The output layer's "
+    "reference logit (subtracted from the others, same argmax) is a stored 0, not a dot product. Check "
+    "the cl2000 listing (-k): RPT || MACF32 / DMAC with an immediate count in every row, no reload of the "
+    "weight pointer between rows; otherwise these figures do not apply.",
     "annmpc_add32/sub32 (saturating) charged as ADDL + a MINL/MAXL clamp; the portable int64 form "
     "compiles to 64-bit compares, which the C28x compiler evaluates with run-time-support calls "
     "(SPRU514Z) unless mapped to a saturating form under __TMS320C28XX__ as annmpc_qmpy32 is.",
