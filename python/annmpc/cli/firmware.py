@@ -125,7 +125,7 @@ def register(sub) -> None:
     p.add_argument("--out", type=Path, default=DEFAULT_FIRMWARE, help=f"output folder (default {DEFAULT_FIRMWARE})")
     p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"dataset/model cache (default {DEFAULT_CACHE})")
     p.add_argument("--hidden", type=int_in(1, 1024),
-                   help="hidden units of the network trained here (default 15 paper; hardware 8 / 12 / 24 at "
+                   help="hidden units of the network trained here (default 15 paper; hardware 8 / 11 / 24 at "
                         "horizon 1 / 2 / 3)")
     p.add_argument("--seed", type=int_in(0, 2**63 - 1), default=0, help="training seed of the default model (default 0)")
     p.add_argument("--tanh", choices=("table", "libm"), default="table",
