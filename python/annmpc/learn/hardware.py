@@ -53,7 +53,7 @@ DEFAULT_RATED_R = 10.0          # ohm: the paper's Table II load
 # Hidden units by horizon, chosen by measurement (test accuracy on held-out trajectories, 1 DAgger
 # round, 13 inputs): h1 8 units 0.9987 on the default plant, 0.9967 on Ts 28u L 3m C 45u Vdc 510
 # Vref 220 (goal 0.99; the smallest network that fits the C28x budget of every arithmetic); h2
-# (goal 0.99): 10 units 0.9897, 11 0.9911 (seed 1: 0.9903), 12 0.9918 on the default plant, 11
+# (no goal of its own, held to h1's 0.99): 10 units 0.9897, 11 0.9911 (seed 1: 0.9903), 12 0.9918 on the default plant, 11
 # 0.9907 and 12 0.9893 on the other: 11 is the smallest that clears the goal on both (and its
 # float32 C fits the C28x budget: 1,084 worst-case cycles, 12 units 1,144); h3 (goal 0.97): 12 units 0.969, 16 0.975, 20 0.975, 24 0.979 (seed 1: 0.977) on the
 # default plant, and 16 0.969, 20 0.970, 24 0.978 on the other plant: 24 is the smallest that
