@@ -206,6 +206,18 @@ def test_budget_cli_writes_report_json_and_chart(firmware, tmp_path):
     mpc_f = sorted((r["horizon"], r["estimate"]["ram"]["worst"]) for r in rows
                    if r["kind"] == "fsmpc" and r["arithmetic"] == "float32")
     assert mpc_f[0][1] < mpc_f[1][1] < mpc_f[2][1]
+    for r in rows:                             # the hidden-size scan reproduces the real size's estimate
+        hl = r["hidden_limit"]
+        if r["kind"] != "ann":
+            assert hl is None
+            continue
+        w = {int(k): v for k, v in hl["worst_by_hidden"].items()}
+        assert w[hl["hidden"]] == r["estimate"]["ram"]["worst"], r["name"]
+        assert all(w[h] < w[h + 1] for h in range(1, max(w)))                      # more units cost more
+        n = hl["largest_within_goal"]
+        assert (n == 0 or w[n] <= hl["limit_cycles"]) and w[n + 1] > hl["limit_cycles"], r["name"]
+        assert (n >= hl["hidden"]) == r["estimate"]["goal"]["meets"], r["name"]
+    assert "Hidden-layer size within the goal" in report
     h3 = [r for r in rows if r["kind"] == "fsmpc" and r["horizon"] == 3]
     assert {r["arithmetic"] for r in h3} == {"float32", "fixed"}
     for r in h3:                               # generated code, compiled and measured like the rest

@@ -349,6 +349,37 @@ MEASURE_ON_BOARD = (
 )
 
 
+HIDDEN_SCAN = 64           # hidden sizes tried by hidden_size_limit
+
+
+def hidden_size_limit(ctx: dict, target: dict, h_max: int = HIDDEN_SCAN) -> dict | None:
+    """For a one-hidden-layer ANN: its worst-case RAM cycles (ISR included) as a function of the
+    hidden size, same inputs, activations and arithmetic, from the generator's own op formulas
+    (ann_gen.float_ops / fixed_ops on the context with the layer sizes changed: the formulas the
+    instrumented host build checks for the real size); the largest size within the goal. None for
+    other networks."""
+    import copy
+
+    from ..codegen import ann_gen
+    if ctx.get("kind") != "ann" or len(ctx.get("layers", ())) != 2:
+        return None
+    fraction = goal_fraction(ctx)
+    limit = fraction * GOAL_PERIOD_US * 1e-6 * float(target["target"]["clock_hz"])
+    worst = {}
+    for h in range(1, h_max + 1):
+        c = copy.deepcopy(ctx)
+        hid, out = c["layers"]
+        hid.update(rows=h, rows_pad=ann_gen.pad2(h), rows_stored=h, zero_rows=[])
+        out.update(cols=h, cols_pad=ann_gen.pad2(h))
+        ops = ann_gen.float_ops(c) if ctx["arithmetic"] == "float32" else ann_gen.fixed_ops(c)
+        worst[h] = estimate(ops, ctx["arithmetic"], pseudo_counts(c)["rom"], target, fraction)["ram"]["worst"]
+    fits = [h for h, w in worst.items() if w <= limit]
+    n = ctx["layers"][0]["rows"]
+    return {"hidden": n, "largest_within_goal": max(fits) if fits else 0, "limit_cycles": limit,
+            "per_unit_worst": (worst[min(n + 2, h_max)] - worst[max(n - 2, 1)]) / (min(n + 2, h_max) - max(n - 2, 1)),
+            "worst_by_hidden": worst}
+
+
 def _row_base(entry: dict, variant: str, target: dict) -> dict:
     ctx = entry["context"]
     pseudo = pseudo_counts(ctx)
@@ -363,6 +394,7 @@ def _row_base(entry: dict, variant: str, target: dict) -> dict:
                    "tables": [{"name": n, "type": t, "elements": k, "bytes": 2 * C28X_WORDS[t] * k}
                               for n, t, k in tables]},
         "ops_check": None, "cortex_m4": None,
+        "hidden_limit": hidden_size_limit(ctx, target) if variant == "default" else None,
     }
 
 
@@ -434,8 +466,12 @@ def _miss_reason(row: dict, target: dict) -> str:
         c = row["_ctx"]
         macs = sum(L.get("rows_stored", L["rows"]) * L["cols_pad"] for L in c["layers"])
         rows = sum(L.get("rows_stored", L["rows"]) for L in c["layers"])
+        hl = row.get("hidden_limit")
+        fit = ("" if not hl else
+               f"; with these inputs at most {hl['largest_within_goal']} hidden units fit the goal (each costs "
+               f"about {hl['per_unit_worst']:.0f} worst-case cycles)")
         why.append(f"{macs} padded multiply-accumulates in {rows} dot products (network {c['shape']}): a smaller "
-                   f"network, or fewer inputs, is what reduces them")
+                   f"network, or fewer inputs, is what reduces them{fit}")
     if "f32_tanh_libm" in ops:
         _, tw = op_cycles(target, "f32_tanh_libm")
         why.append(f"libm tanhf costs up to {fmt_int(ops['f32_tanh_libm'] * tw)} cycles (approx entry): "

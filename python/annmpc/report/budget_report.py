@@ -92,6 +92,21 @@ def render_markdown(d: dict) -> str:
                 brow.append([label(r), _n(before), _n(w), f"{100 * (w - before) / before:+.0f} %"])
         L += ["Before and after the C28x repeated-MAC kernel shapes (" + bk["note"] + "):", "",
               _table(["controller", "worst before", "worst now", "change"], brow), ""]
+    hrows = []
+    for r in rows:
+        hl = r.get("hidden_limit")
+        if hl:
+            best_fit = hl["largest_within_goal"]
+            hrows.append([label(r), str(hl["hidden"]), _n(r["estimate"]["ram"]["worst"]), _n(hl["limit_cycles"]),
+                          _n(hl["per_unit_worst"]), str(best_fit) if best_fit else "none",
+                          _n(hl["worst_by_hidden"][best_fit]) if best_fit else "-"])
+    if hrows:
+        L += ["Hidden-layer size within the goal, same inputs and arithmetic (the generator's op formulas "
+              "with the layer sizes changed: the real size's row equals the estimate above). Retrain with "
+              "`--hidden N` and check the network's accuracy; the cycles of a size do not depend on its "
+              "weights.", "",
+              _table(["controller", "hidden units", "worst (RAM)", "goal", "cycles per unit", "largest within goal",
+                      "its worst"], hrows), ""]
     others = [r for r in rows if r["variant"] != "default" and not r["estimate"]["goal"]["meets"]]
     if others:
         L += ["Other variants over the goal (shown for the horizon comparison):", ""]
