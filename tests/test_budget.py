@@ -163,6 +163,7 @@ def test_calibration_within_20_percent_for_every_claimed_kernel():
             other = by_name[c["conflicts_with"]]
             assert other["covered"] and other["within_20"], (c["name"], other["name"])
             assert len(c["reason"]) > 40
+            assert c["best"] <= c["published"] <= c["worst"], c["name"]   # still inside the model's spread
             continue
         assert abs(c["error_percent"]) <= 20.0, (c["name"], c["estimate"], c["published"])
     names = {c["name"] for c in cal}

@@ -221,6 +221,41 @@ def test_ann_float_c_matches_python_on_100k_inputs(firmware):
     assert np.mean(dec == ref.argmax(axis=1)) >= 0.9999
 
 
+def test_float_c_and_python_decide_alike_on_nan_and_inf(firmware, tmp_path):
+    """The float C's argmax: the first maximum wins and a NaN logit never replaces the best so far;
+    control.ann.decide is the same rule in Python (np.argmax would pick the first NaN). Checked on
+    a network with no hidden layer, whose logits follow NaN and infinite inputs, and on the h1
+    network, through the C and the Python twin (FloatANNReference) step by step."""
+    from annmpc.control.ann import decide
+    from annmpc.verify.references import FloatANNReference
+    z = np.array([[np.nan, 1, 2, 0, 0, 0, 0], [1, np.nan, 3, 3, 0, 0, 0], [0] * 7, [-np.inf, np.nan, -1, 5, 5, 0, 0]])
+    assert decide(z).tolist() == [0, 2, 0, 3]
+    rng = np.random.default_rng(5)
+    finite = rng.normal(0, 1, (1000, 7))
+    assert np.array_equal(decide(finite), finite.argmax(axis=1))
+    lin = random_model(hidden=[], activations=[], seed=4)
+    d = tmp_path / "lin"
+    generate(lin, SystemParams(), d)
+    X = []                                     # two infinite inputs: inf - inf makes some logits NaN
+    for i in range(8):
+        for j in range(i + 1, 8):
+            for si, sj in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+                x = rng.normal(0, 100, 8)
+                x[i], x[j] = si * np.inf, sj * np.inf
+                X.append(x)
+    X += [np.full(8, np.nan), np.full(8, 1e38), np.full(8, -1e38)]
+    X = np.array(X)
+    with np.errstate(invalid="ignore", over="ignore"):
+        Z = FloatANNReference(lin).batch(X)
+    assert np.any(decide(Z) != np.argmax(Z, axis=1))        # inputs where the two rules differ
+    for model, folder in ((lin, d), (firmware["h1"][1], firmware["h1"][0])):
+        cc = CController(build(folder), "annmpc_ann_f32")
+        ref = FloatANNReference(model)
+        with np.errstate(invalid="ignore", over="ignore"):
+            for k in range(len(X)):
+                assert cc.step(X[k]) == ref.step(X[k]), (k, X[k], cc.debug(), ref.last_logits)
+
+
 def test_fixed_controllers_equal_their_emulation(firmware):
     for name, (d, model, opts) in firmware.items():
         built = build(d)

@@ -72,8 +72,10 @@ def folded_layers(model: ANNModel) -> list:
 
 
 def zero_rows(W: np.ndarray, b: np.ndarray) -> list:
-    """Rows whose weights and bias are all zero (the reference logit): not computed, 0."""
-    return [j for j in range(W.shape[0]) if not np.any(W[j]) and b[j] == 0]
+    """Rows whose weights and bias are all zero (the reference logit): not computed, 0. At least
+    one row is always computed (all rows equal: the first), so no weight table is empty."""
+    z = [j for j in range(W.shape[0]) if not np.any(W[j]) and b[j] == 0]
+    return z[1:] if len(z) == W.shape[0] else z
 
 
 def _skip_zero_rows(L: dict, W: np.ndarray, b: np.ndarray) -> None:
@@ -114,7 +116,9 @@ def tanh_signed_lines_float() -> np.ndarray:
     """The float C's table: rows for the segments -256 .. 256 of u = 32 z (row 256 + i for
     segment i), row i = (c_i, m_i) and row -i = (-c_i, m_i), so that y = c + m u is odd in u
     without an abs or a sign select: the C truncates u toward zero, and for u in (-(i + 1), -i]
-    -c_i + m_i u = -(c_i + m_i |u|) exactly (negation is exact and round-to-nearest symmetric)."""
+    -c_i + m_i u = -(c_i + m_i |u|) exactly (negation is exact and round-to-nearest symmetric);
+    the one difference from the half table with the sign applied is the sign of a zero result
+    (the 16 negative subnormals nearest 0 give +0 instead of -0, equal in every comparison)."""
     lines = tanh_lines_float()
     neg = np.stack([-lines[:0:-1, 0], lines[:0:-1, 1]], axis=1)
     return np.concatenate([neg, lines])

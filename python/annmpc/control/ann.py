@@ -157,7 +157,7 @@ class ANNModel:
         return a
 
     def predict(self, X):
-        return np.argmax(self.logits(X), axis=-1)
+        return decide(self.logits(X))
 
     def check(self, where: str = "model") -> "ANNModel":
         """Shapes chain, 7 linear outputs, finite numbers, known features: one-line errors."""
@@ -311,6 +311,20 @@ def load_model(path) -> ANNModel:
     return load_model_file(path)[0]
 
 
+def decide(z) -> np.ndarray:
+    """The decision from logits (..., 7) as the generated C takes it: the first maximum wins and a
+    NaN logit never replaces the best so far (so a NaN in logit 0 gives 0). Equal to np.argmax
+    for finite logits."""
+    z = np.asarray(z, dtype=float)
+    top = z[..., 0]
+    best = np.zeros(z.shape[:-1], dtype=np.int64)
+    for k in range(1, z.shape[-1]):
+        better = z[..., k] > top
+        best = np.where(better, k, best)
+        top = np.where(better, z[..., k], top)
+    return best
+
+
 class ANNController:
     """Float64 reference controller: ``step(x8)`` -> argmax of the logits (first maximum wins).
     The features that need memory (previous sample, vector being applied) come from its state;
@@ -333,7 +347,7 @@ class ANNController:
         inp = self.state.inputs(x)
         z = self._logits(inp)
         self.last_logits = z
-        u = int(np.argmax(z))
+        u = int(decide(z))
         self.state.advance(x, u)
         return u
 

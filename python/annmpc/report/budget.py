@@ -357,14 +357,20 @@ def hidden_size_limit(ctx: dict, target: dict, h_max: int = HIDDEN_SCAN) -> dict
     hidden size, same inputs, activations and arithmetic, from the generator's own op formulas
     (ann_gen.float_ops / fixed_ops on the context with the layer sizes changed: the formulas the
     instrumented host build checks for the real size); the largest size within the goal. None for
-    other networks."""
+    other networks: more or fewer layers, a linear hidden layer (its fixed-point shifts, and so its
+    saturations, depend on the weights), or a manifest from before the output-row fold (no
+    ``rows_stored``: the current formulas would not reproduce its counts)."""
     import copy
 
     from ..codegen import ann_gen
-    if ctx.get("kind") != "ann" or len(ctx.get("layers", ())) != 2:
+    layers = ctx.get("layers", ())
+    if (ctx.get("kind") != "ann" or len(layers) != 2 or layers[0].get("act") not in ("tanh", "logsig")
+            or any("rows_stored" not in L for L in layers)):
         return None
     fraction = goal_fraction(ctx)
     limit = fraction * GOAL_PERIOD_US * 1e-6 * float(target["target"]["clock_hz"])
+    n = int(layers[0]["rows"])
+    h_max = max(h_max, n + 2)
     worst = {}
     for h in range(1, h_max + 1):
         c = copy.deepcopy(ctx)
@@ -374,10 +380,9 @@ def hidden_size_limit(ctx: dict, target: dict, h_max: int = HIDDEN_SCAN) -> dict
         ops = ann_gen.float_ops(c) if ctx["arithmetic"] == "float32" else ann_gen.fixed_ops(c)
         worst[h] = estimate(ops, ctx["arithmetic"], pseudo_counts(c)["rom"], target, fraction)["ram"]["worst"]
     fits = [h for h, w in worst.items() if w <= limit]
-    n = ctx["layers"][0]["rows"]
+    lo, hi = max(n - 2, 1), n + 2                       # the cost of a unit around the real size
     return {"hidden": n, "largest_within_goal": max(fits) if fits else 0, "limit_cycles": limit,
-            "per_unit_worst": (worst[min(n + 2, h_max)] - worst[max(n - 2, 1)]) / (min(n + 2, h_max) - max(n - 2, 1)),
-            "worst_by_hidden": worst}
+            "per_unit_worst": (worst[hi] - worst[lo]) / (hi - lo), "worst_by_hidden": worst}
 
 
 def _row_base(entry: dict, variant: str, target: dict) -> dict:

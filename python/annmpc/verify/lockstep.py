@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..control import features as feat
+from ..control.ann import decide
 from ..errors import ConfigError
 from ..physics.params import SystemParams
 from ..physics.simulate import SimResult, run
@@ -68,7 +69,7 @@ class _Side:
             o = self.obj
             Z = o.batch(XI if self.takes_int else X, applied)
             self.dbg = Z
-            self.u = np.argmax(Z, axis=1)        # first maximum wins, as step() does
+            self.u = decide(Z) if self.kind == "ann" else np.argmax(Z, axis=1)   # as step() does
         dt = np.int64 if (self.takes_int or self.is_c and self.obj.fixed) else float
         return np.asarray(self.u, dtype=np.int64), np.asarray(self.dbg, dtype=dt)
 
