@@ -52,3 +52,28 @@ def test_conditions_tables():
     assert parse_case_list("S1-S3,S20") == ["S1", "S2", "S3", "S20"]
     with pytest.raises(ConfigError):
         get_condition("S51")
+
+
+def test_cache_prune_drops_least_recently_used_entries_only(tmp_path, monkeypatch):
+    import os
+
+    from annmpc.fileio import cache_limit_bytes, prune_cache
+    names = ["dataset70-a.npz", "dataset70-b.npz", "model70-c.json", "hardware-h1-d.json"]
+    for t, name in enumerate(names, start=1):
+        (tmp_path / name).write_bytes(b"x" * 100)
+        os.utime(tmp_path / name, (t, t))                   # a is the least recently used
+    (tmp_path / "notes.txt").write_bytes(b"y" * 1000)       # not annmpc's: never touched
+    assert prune_cache(tmp_path, limit_bytes=0) == []        # 0: no limit
+    gone = prune_cache(tmp_path, limit_bytes=250, keep=[tmp_path / "dataset70-a.npz"])
+    assert [p.name for p in gone] == ["dataset70-b.npz"]     # a is kept although oldest
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dataset70-a.npz", "hardware-h1-d.json",
+                                                          "model70-c.json", "notes.txt"]
+    assert [p.name for p in prune_cache(tmp_path, limit_bytes=250)] == ["dataset70-a.npz"]
+    monkeypatch.setenv("ANNMPC_CACHE_MB", "0.5")
+    assert cache_limit_bytes() == 500_000
+    monkeypatch.delenv("ANNMPC_CACHE_MB")
+    assert cache_limit_bytes() == 1e9
+    for bad in ("lots", "-1", "nan", "inf"):
+        monkeypatch.setenv("ANNMPC_CACHE_MB", bad)
+        with pytest.raises(ConfigError, match="ANNMPC_CACHE_MB"):
+            cache_limit_bytes()

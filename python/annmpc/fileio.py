@@ -74,3 +74,58 @@ def write_text(path, text: str) -> None:
 
 def write_json(path, obj) -> None:
     write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+# ---------------------------------------------------------------- the content-keyed cache folder
+CACHE_PATTERNS = ("dataset*-*.npz", "model*-*.json", "hardware-h*-*.json", "hardware-h*-dataset-*.npz")
+DEFAULT_CACHE_MB = 1000.0        # ANNMPC_CACHE_MB overrides; 0 keeps everything
+
+
+def cache_limit_bytes() -> float:
+    """The cache folder's size limit (bytes) from ANNMPC_CACHE_MB (default 1000 MB; 0: no limit).
+    A value that is not a number >= 0 is an error, not a silent default."""
+    from .errors import ConfigError
+    raw = os.environ.get("ANNMPC_CACHE_MB", "").strip()
+    if not raw:
+        return DEFAULT_CACHE_MB * 1e6
+    try:
+        mb = float(raw)
+    except ValueError:
+        mb = -1.0
+    if not mb >= 0 or math.isinf(mb):
+        raise ConfigError(f"ANNMPC_CACHE_MB must be a number of megabytes >= 0, got {raw!r}")
+    return mb * 1e6
+
+
+def touch(path) -> None:
+    """Mark a cache entry as just used (its mtime orders the pruning)."""
+    with contextlib.suppress(OSError):
+        os.utime(path)
+
+
+def prune_cache(cache, limit_bytes: float | None = None, keep=()) -> list:
+    """Delete the least recently used cache entries (annmpc's own file patterns only) until the
+    folder's entries total at most ``limit_bytes`` (default :func:`cache_limit_bytes`; 0: keep
+    everything). The entries in ``keep`` (just written or used) are never deleted. Every entry is
+    a content-keyed result that annmpc rebuilds when it is missing. Returns the deleted paths."""
+    limit = cache_limit_bytes() if limit_bytes is None else float(limit_bytes)
+    if limit <= 0:
+        return []
+    cache = Path(cache)
+    keep = {Path(p).resolve() for p in keep}
+    entries = []
+    for pattern in CACHE_PATTERNS:
+        for p in cache.glob(pattern):
+            with contextlib.suppress(OSError):
+                st = p.stat()
+                entries.append((st.st_mtime, st.st_size, p))
+    entries.sort(key=lambda e: (-e[0], str(e[2])))                  # newest first
+    total, deleted = 0, []
+    for _mtime, size, p in entries:
+        total += size
+        if total > limit and p.resolve() not in keep:
+            with contextlib.suppress(OSError):
+                p.unlink()
+                deleted.append(p)
+                total -= size
+    return deleted

@@ -52,22 +52,37 @@ def log(msg: str, quiet: bool = False) -> None:
         print(msg, file=sys.stderr, flush=True)
 
 
+def _used(cache: Path, *paths, quiet: bool = False) -> None:
+    """Mark the entries this step used and drop the least recently used others beyond the cache's
+    size limit (ANNMPC_CACHE_MB, default 1000 MB)."""
+    from ..fileio import prune_cache, touch
+    for p in paths:
+        touch(p)
+    gone = prune_cache(cache, keep=paths)
+    if gone:
+        log(f"cache: removed {len(gone)} least recently used entries beyond the size limit (ANNMPC_CACHE_MB)", quiet)
+
+
 def ensure_dataset(cache: Path, only: int = 70, *, quiet: bool = False, workers: int = 2):
     """annmpc's own dataset over training conditions T1..T<only> (60 or 70)."""
+    from ..fileio import cache_limit_bytes
     from ..physics.conditions import training_conditions
     from .dataset import build_dataset, load_dataset
+    cache_limit_bytes()                          # a bad ANNMPC_CACHE_MB fails before any work
     conds = training_conditions(only)
     key = _key({"v": __version__, "conditions": [c.name for c in conds], "kind": "dataset"})
     path = Path(cache) / f"dataset{only}-{key}.npz"
     if path.is_file():
         ds = load_dataset(path)
         log(f"dataset: cached {path} ({len(ds.y)} samples)", quiet)
+        _used(cache, path, quiet=quiet)
         return ds, path
     log(f"dataset: running the FS-MPC expert over {len(conds)} training conditions ...", quiet)
     t0 = time.perf_counter()
     ds = build_dataset(conds, progress=not quiet and sys.stderr.isatty(), workers=workers)
     ds.save(path)
     log(f"dataset: {len(ds.y)} samples in {time.perf_counter() - t0:.1f} s -> {path}", quiet)
+    _used(cache, path, quiet=quiet)
     return ds, path
 
 
@@ -75,19 +90,21 @@ def ensure_model(cache: Path, only: int = 70, *, hidden: int = 15, seed: int = 0
                  workers: int = 2):
     """The paper's MLP trained with SCG on :func:`ensure_dataset`; returns (model path, dataset)."""
     from .train import TrainConfig, train
-    ds, _ = ensure_dataset(cache, only, quiet=quiet, workers=workers)
+    ds, dpath = ensure_dataset(cache, only, quiet=quiet, workers=workers)
     cfg = TrainConfig(hidden=hidden, seed=seed)
     key = _key({"dataset": ds.sha256, "cfg": cfg.optimizer_settings(), "hidden": hidden, "seed": seed,
                 "v": __version__})
     path = Path(cache) / f"model{only}-{key}.json"
     if path.is_file():
         log(f"model: cached {path}", quiet)
+        _used(cache, dpath, path, quiet=quiet)
         return path, ds
     log(f"train: {hidden} hidden units, SCG, seed {seed}, {len(ds.y)} samples ...", quiet)
     t0 = time.perf_counter()
     res = train(ds, cfg, progress=not quiet and sys.stderr.isatty())
     res.model.save(path)
     log(f"train: test accuracy {res.metrics['test_accuracy']:.4f} in {time.perf_counter() - t0:.1f} s -> {path}", quiet)
+    _used(cache, dpath, path, quiet=quiet)
     return path, ds
 
 
@@ -103,14 +120,17 @@ def ensure_hardware_model(cache: Path, spec, *, quiet: bool = False, workers: in
     """The hardware profile's network for ``spec`` (learn.hardware): expert data and model cached
     by content key; returns (model path, report): the training report, or {"cached": True} (the
     model's meta holds its rounds)."""
+    from ..fileio import cache_limit_bytes
     from .dataset import load_dataset
     from .hardware import envelope, expert_dataset, train_hardware
+    cache_limit_bytes()                          # a bad ANNMPC_CACHE_MB fails before any work
     dkey, mkey = hardware_keys(spec)
     cache = Path(cache)
     mpath = cache / f"hardware-h{spec.horizon}-{mkey}.json"
     dpath = cache / f"hardware-h{spec.horizon}-dataset-{dkey}.npz"
     if mpath.is_file():
         log(f"model: cached {mpath}", quiet)
+        _used(cache, mpath, quiet=quiet)
         return mpath, {"cached": True}
     t0 = time.perf_counter()
     if dpath.is_file():
@@ -127,4 +147,5 @@ def ensure_hardware_model(cache: Path, spec, *, quiet: bool = False, workers: in
     model.meta["dataset"] = {"sha256": ds.sha256, "path": str(dpath), "samples": int(ds.n_samples)}
     model.save(mpath)
     log(f"model: {model.shape_text}, test accuracy {report['test_accuracy']:.4f} -> {mpath}", quiet)
+    _used(cache, dpath, mpath, quiet=quiet)
     return mpath, {**report, "cached": False}
