@@ -15,7 +15,8 @@ HARDWARE_MARGIN = 1.5
 def tanh_agreement(model, X) -> float:
     """Share of decisions the table tanh leaves unchanged vs exact tanh (float64)."""
     from ..codegen import ann_gen
-    return float((ann_gen.float_emulate(model, X, "table").argmax(1) == model.predict(X)).mean())
+    from ..control.ann import decide
+    return float((decide(ann_gen.float_emulate(model, X, "table")) == model.predict(X)).mean())
 
 
 def _hardware_spec(a, params):

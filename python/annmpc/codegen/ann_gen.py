@@ -78,16 +78,15 @@ def zero_rows(W: np.ndarray, b: np.ndarray) -> list:
     return z[1:] if len(z) == W.shape[0] else z
 
 
-def _skip_zero_rows(L: dict, W: np.ndarray, b: np.ndarray) -> None:
+def _skip_zero_rows(L: dict, W: np.ndarray, b: np.ndarray) -> list:
     """The output layer's zero rows are not stored or computed: L["wrow"][j] is row j's index
-    in the emitted table (None: logit j = 0)."""
+    in the emitted table (None: logit j = 0). Returns the rows that are stored, in order."""
     z = zero_rows(W, b) if L["last"] else []
+    keep = [j for j in range(W.shape[0]) if j not in z]
     L["zero_rows"] = z
-    L["wrow"], k = [], 0
-    for j in range(W.shape[0]):
-        L["wrow"].append(None if j in z else k)
-        k += j not in z
-    L["rows_stored"] = k
+    L["wrow"] = [keep.index(j) if j in keep else None for j in range(W.shape[0])]
+    L["rows_stored"] = len(keep)
+    return keep
 
 
 def tanh_table_float() -> np.ndarray:
@@ -186,12 +185,10 @@ def float_context(model: ANNModel, prefix: str, tanh: str = "table") -> dict:
         # (logsig's tanh(z / 2): by 16), a power of two, so its sums are exactly 32 z
         L["scale"] = (2 ** TANH_STEP_LOG2 // (2 if act == "logsig" else 1)
                       if tanh == "table" and act in ("tanh", "logsig") else 1)
-        _skip_zero_rows(L, W, b)
-        keep = [j for j in range(W.shape[0]) if L["wrow"][j] is not None]
+        keep = _skip_zero_rows(L, W, b)
         L["w"] = [[c_float(v) for v in row] for row in (_pad_rows(W) * L["scale"])[keep]]
         L["b"] = [c_float(v) for v in (b * L["scale"])[keep]]
         layers.append(L)
-    ctx["logit_reference"] = layers[-1]["zero_rows"][0] if layers[-1]["zero_rows"] else None
     ctx.update({"tanh": tanh, "layers": layers,
                 "tanh_lines": [f"{{ {c_float(c)}, {c_float(m)} }}" for c, m in tanh_signed_lines_float()],
                 "tanh_steps": 2 ** TANH_STEP_LOG2, "tanh_max_error": tanh_table_error()})
@@ -318,8 +315,7 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0)
             q_next, b_next = qo, bz
         else:
             q_next, b_next = qa, bz
-        _skip_zero_rows(L, W, b)
-        keep = [j for j in range(W.shape[0]) if L["wrow"][j] is not None]
+        keep = _skip_zero_rows(L, W, b)
         L["w"] = [[c_int(v, bits) for v in row] for row in L["w_int"][keep]]
         L["b"] = [c_int(v) for v in L["b_int"][keep]]
         layers.append(L)
@@ -336,7 +332,6 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0)
                          "the declared input range are too large for this width)")
     ctx["qz"] = qz
     ctx["layers"] = layers
-    ctx["logit_reference"] = layers[-1]["zero_rows"][0] if layers[-1]["zero_rows"] else None
     ctx["qa_out"] = layers[-1]["qa"]
     tab = tanh_table_float()
     ctx["tanh_int"] = (np.minimum(to_fixed(tab, qh, 17), INT16_MAX) if width == 16 else to_fixed(tab, qh))

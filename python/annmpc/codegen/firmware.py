@@ -39,7 +39,8 @@ def _state_fields(ctx: dict) -> list:
     f = ctx["arithmetic"] == "float32"
     num = "float" if f else "int32_t"
     if ctx["kind"] == "ann":
-        ref = ctx.get("logit_reference")
+        zero = ctx["layers"][-1]["zero_rows"]              # the reference logit of the output-row fold
+        ref = zero[0] if zero else None
         fields = [{"decl": f"{num} logits[ANNMPC_N_VECTORS]", "comment": "debug: last logits" +
                    ("" if ref is None else f" minus logit {ref}") + ("" if f else f" (Q{ctx['qa_out']})")}]
         if ctx["needs_prev"]:

@@ -63,8 +63,8 @@ def _used(cache: Path, *paths, quiet: bool = False) -> None:
         log(f"cache: removed {len(gone)} least recently used entries beyond the size limit (ANNMPC_CACHE_MB)", quiet)
 
 
-def ensure_dataset(cache: Path, only: int = 70, *, quiet: bool = False, workers: int = 2):
-    """annmpc's own dataset over training conditions T1..T<only> (60 or 70)."""
+def _dataset(cache: Path, only: int, quiet: bool, workers: int):
+    """(dataset, path) from the cache or built; the caller marks what it used (:func:`_used`)."""
     from ..fileio import cache_limit_bytes
     from ..physics.conditions import training_conditions
     from .dataset import build_dataset, load_dataset
@@ -75,13 +75,18 @@ def ensure_dataset(cache: Path, only: int = 70, *, quiet: bool = False, workers:
     if path.is_file():
         ds = load_dataset(path)
         log(f"dataset: cached {path} ({len(ds.y)} samples)", quiet)
-        _used(cache, path, quiet=quiet)
         return ds, path
     log(f"dataset: running the FS-MPC expert over {len(conds)} training conditions ...", quiet)
     t0 = time.perf_counter()
     ds = build_dataset(conds, progress=not quiet and sys.stderr.isatty(), workers=workers)
     ds.save(path)
     log(f"dataset: {len(ds.y)} samples in {time.perf_counter() - t0:.1f} s -> {path}", quiet)
+    return ds, path
+
+
+def ensure_dataset(cache: Path, only: int = 70, *, quiet: bool = False, workers: int = 2):
+    """annmpc's own dataset over training conditions T1..T<only> (60 or 70)."""
+    ds, path = _dataset(cache, only, quiet, workers)
     _used(cache, path, quiet=quiet)
     return ds, path
 
@@ -90,7 +95,7 @@ def ensure_model(cache: Path, only: int = 70, *, hidden: int = 15, seed: int = 0
                  workers: int = 2):
     """The paper's MLP trained with SCG on :func:`ensure_dataset`; returns (model path, dataset)."""
     from .train import TrainConfig, train
-    ds, dpath = ensure_dataset(cache, only, quiet=quiet, workers=workers)
+    ds, dpath = _dataset(cache, only, quiet, workers)     # pruned once below, with the model kept
     cfg = TrainConfig(hidden=hidden, seed=seed)
     key = _key({"dataset": ds.sha256, "cfg": cfg.optimizer_settings(), "hidden": hidden, "seed": seed,
                 "v": __version__})

@@ -151,6 +151,12 @@ def calibrate(target: dict) -> list:
 C28X_WORDS = {"float": 2, "int32_t": 2, "uint32_t": 2, "int16_t": 1, "uint16_t": 1}
 
 
+def stored_rows(L: dict) -> int:
+    """The rows of a layer the C stores and computes (the output-row fold's reference logit is a
+    stored 0; a manifest from before the fold has every row)."""
+    return L.get("rows_stored", L["rows"])
+
+
 def const_tables(ctx: dict) -> list:
     """(name, C type, elements) of every const table the template emits for this context."""
     if ctx["kind"] == "ann":
@@ -159,7 +165,7 @@ def const_tables(ctx: dict) -> list:
         wt = "float" if f else ("int16_t" if ctx["width"] == 16 else "int32_t")
         t = [] if f else [("IN_MAX", "int32_t", ctx["n_in"])]
         for L in ctx["layers"]:
-            r = L.get("rows_stored", L["rows"])
+            r = stored_rows(L)
             t += [(f"W{L['k']}", wt, r * L["cols_pad"]), (f"B{L['k']}", "float" if f else "int32_t", r)]
         if ctx["needs_applied"]:
             t.append(("SWITCH_STATE", wt, 21))
@@ -230,7 +236,7 @@ def pseudo_counts(ctx: dict) -> dict:
         inline = 0
         table = not f or ctx.get("tanh") == "table"
         for L in ctx["layers"]:
-            r = L.get("rows_stored", L["rows"])                   # the reference logit is not computed
+            r = stored_rows(L)
             rom += r * (L["cols_pad"] // 2 if per_pair else L["cols_pad"]) + r
             if L["act"] in ("tanh", "logsig") and table:
                 rom += 2 * L["rows"]
@@ -469,8 +475,8 @@ def _miss_reason(row: dict, target: dict) -> str:
     why = []
     if row["kind"] == "ann":
         c = row["_ctx"]
-        macs = sum(L.get("rows_stored", L["rows"]) * L["cols_pad"] for L in c["layers"])
-        rows = sum(L.get("rows_stored", L["rows"]) for L in c["layers"])
+        macs = sum(stored_rows(L) * L["cols_pad"] for L in c["layers"])
+        rows = sum(stored_rows(L) for L in c["layers"])
         hl = row.get("hidden_limit")
         fit = ("" if not hl else
                f"; with these inputs at most {hl['largest_within_goal']} hidden units fit the goal (each costs "
