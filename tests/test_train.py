@@ -118,12 +118,18 @@ def test_early_stopping_counts_like_matlab():
     assert nan.stop
 
 
-def test_training_is_deterministic_for_a_seed(tiny):
+def test_training_is_deterministic_for_a_seed(tiny, tmp_path):
     cfg = TrainConfig(hidden=6, epochs=25, seed=4)
     a, b = train(tiny, cfg), train(tiny, cfg)
     c = train(tiny, TrainConfig(hidden=6, epochs=25, seed=5))
     for k in ("W1", "b1", "W2", "b2", "x_min", "x_max"):
         assert np.array_equal(getattr(a.model, k), getattr(b.model, k))
+    # the same weights give the same file (its sha256 names the model in manifests and ONNX)
+    assert a.metrics["wall_s"] != b.metrics["wall_s"]
+    pa, pb = tmp_path / "a.json", tmp_path / "b.json"
+    a.model.save(pa)
+    b.model.save(pb)
+    assert pa.read_bytes() == pb.read_bytes()
     assert a.metrics["test_accuracy"] == b.metrics["test_accuracy"] and a.history == b.history
     assert not np.array_equal(a.model.W1, c.model.W1)
 
@@ -211,7 +217,8 @@ def test_grid_search_keeps_best_validation(tiny):
     assert [r["hidden"] for r in rows] == [2, 8]
     top = max(rows, key=lambda r: (r["val_accuracy"], -r["val_cross_entropy"]))
     assert best.model.hidden == top["hidden"]
-    assert best.model.meta["training"]["grid"]["results"] == rows
+    assert best.model.meta["training"]["grid"]["results"] == [{k: v for k, v in r.items() if k != "wall_s"}
+                                                             for r in rows]
 
 
 def test_model_round_trip_and_controller(tiny, tmp_path):

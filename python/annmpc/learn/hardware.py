@@ -213,7 +213,7 @@ def train_hardware(spec: HardwareSpec, *, workers: int = 2, progress: bool = Fal
     from ..control.ann import ANNController
     from ..control.mpc import FSMPC
     from ..learn.dataset import Dataset
-    from ..learn.train import TrainConfig, evaluate, train
+    from ..learn.train import TrainConfig, evaluate, train, without_timings
     say = log or (lambda msg: None)
     t0 = time.perf_counter()
     conds = envelope(spec)
@@ -271,12 +271,11 @@ def train_hardware(spec: HardwareSpec, *, workers: int = 2, progress: bool = Fal
     model.expert = spec.expert_dict()
     model.plant = spec.params.to_dict()
     model.computation_delay = True
-    model.meta["hardware"] = {"spec": spec.to_dict(), "conditions": [c.name for c in conds],
-                              "split_conditions": {"train": [conds[i].name for i in tr_c],
-                                                   "val": [conds[i].name for i in va_c],
-                                                   "test": [conds[i].name for i in te_c]},
-                              "rounds": rounds, "expert_samples": int(expert_ds.n_samples),
-                              "dataset_s": dataset_s, "total_s": time.perf_counter() - t0}
+    model.meta["hardware"] = without_timings({"spec": spec.to_dict(), "conditions": [c.name for c in conds],
+                                              "split_conditions": {"train": [conds[i].name for i in tr_c],
+                                                                   "val": [conds[i].name for i in va_c],
+                                                                   "test": [conds[i].name for i in te_c]},
+                                              "rounds": rounds, "expert_samples": int(expert_ds.n_samples)})
     report = {"test_accuracy": rounds[-1]["test_accuracy"], "rounds": rounds, "dataset_s": dataset_s,
               "total_s": time.perf_counter() - t0, "conditions": len(conds)}
     return model, report

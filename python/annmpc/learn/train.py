@@ -491,6 +491,21 @@ def _grad_norm(opt, params) -> float:
     return math.sqrt(sq)
 
 
+# Run timings: the commands report them (logs, --json, the bench), the model file leaves them
+# out, so the same weights give the same model.json: its sha256 names the model in the firmware
+# manifest, the ONNX metadata and the check of `annmpc sil --model`.
+TIMING_KEYS = frozenset({"wall_s", "train_s", "rollout_s", "dataset_s", "total_s"})
+
+
+def without_timings(obj):
+    """``obj`` (nested dicts and lists) without the TIMING_KEYS entries."""
+    if isinstance(obj, dict):
+        return {k: without_timings(v) for k, v in obj.items() if k not in TIMING_KEYS}
+    if isinstance(obj, list):
+        return [without_timings(v) for v in obj]
+    return obj
+
+
 def _meta(ds, cfg: TrainConfig, metrics: dict, grid=None) -> dict:
     training = {"optimizer": cfg.optimizer_settings(), "hidden": cfg.hidden,
                 "loss": "softmax cross-entropy (SCG minimises MATLAB's crossentropy = per-sample / 7)",
@@ -501,10 +516,10 @@ def _meta(ds, cfg: TrainConfig, metrics: dict, grid=None) -> dict:
                 "threads": cfg.threads, "metrics": metrics}
     if grid is not None:
         training["grid"] = grid
-    return {"training": training,
-            "dataset": {"sha256": ds.sha256, "source": ds.source, "samples": int(ds.n_samples),
-                        "conditions": [c.name for c in ds.conditions], "options": ds.options},
-            "seed": cfg.seed, "annmpc_version": __version__}
+    return without_timings({"training": training,
+                            "dataset": {"sha256": ds.sha256, "source": ds.source, "samples": int(ds.n_samples),
+                                        "conditions": [c.name for c in ds.conditions], "options": ds.options},
+                            "seed": cfg.seed, "annmpc_version": __version__})
 
 
 GRID_KEYS = ("hidden", "train_accuracy", "val_accuracy", "test_accuracy", "val_cross_entropy",
