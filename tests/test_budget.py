@@ -146,7 +146,13 @@ def test_cost_model_application():
     assert e["us"]["ram"]["worst"] == pytest.approx((28 + iw) / 150.0)
     assert [p["Ts_us"] for p in e["periods"]] == [25, 30, 33, 35, 40]
     assert e["periods"][0]["ram"]["percent_worst"] == pytest.approx(100 * (28 + iw) / 150.0 / 25)
-    assert e["goal"]["limit_cycles"] == pytest.approx(1125) and e["goal"]["meets"]
+    assert e["goal"]["limit_cycles"] == 1125 and e["goal"]["meets"]
+    # whole cycles: 0.2 x 25 us x 150 MHz is 749.99... in floating point, and a step of exactly
+    # 750 worst-case cycles meets the 16-bit goal printed as 750
+    assert budget.goal_cycles(budget.GOAL_FRACTION_Q16_ANN, 150e6) == 750
+    iw750 = {"i32_add": 750 - iw}
+    e16 = budget.estimate(iw750, "fixed", 0, t, fraction=budget.GOAL_FRACTION_Q16_ANN)
+    assert e16["ram"]["worst"] == 750 and e16["goal"]["limit_cycles"] == 750 and e16["goal"]["meets"]
     with pytest.raises(Exception):
         budget.apply_cost({"no_such_op": 1}, t)
 

@@ -52,10 +52,11 @@ def cmd_budget(a) -> int:
         return 0
     g = data["goal"]
     print(f"{data['target']['cpu']}: cycle ESTIMATES per control step (cost model {Path(data['target']['cost_model']).name}); "
-          f"goal worst <= {g['limit_cycles']:.0f} cycles ({100 * g['fraction']:.0f} % of {g['period_us']:g} us)")
+          f"goal worst <= {g['limit_cycles']:,} cycles ({100 * g['fraction']:.0f} % of {g['period_us']:g} us; "
+          f"the 16-bit ANN {g['q16_ann_limit_cycles']:,}, {100 * g['q16_ann_fraction']:.0f} %)")
     for r in data["controllers"]:
         e = r["estimate"]
-        ok = "meets goal" if e["goal"]["meets"] else "MISSES goal"
+        ok = ("meets" if e["goal"]["meets"] else "MISSES") + f" goal {e['goal']['limit_cycles']:,}"
         print(f"  {label(r):<22} best {e['ram']['best']:>7,.0f}  worst {e['ram']['worst']:>7,.0f} cycles  "
               f"{e['us']['ram']['worst']:6.2f} us = {e['periods'][0]['ram']['percent_worst']:6.1f} % of 25 us  "
               f"[{ok}]{check_mark(r)}")

@@ -99,6 +99,12 @@ def _triple(b: float, w: float) -> dict:
 GOAL_FRACTION_Q16_ANN = 0.20
 
 
+def goal_cycles(fraction: float, clock_hz: float) -> int:
+    """The goal in whole cycles: ``fraction`` of GOAL_PERIOD_US at ``clock_hz``, rounded down (a
+    step cannot use part of a cycle; 0.2 x 25 us x 150 MHz is 749.99... in floating point)."""
+    return int(math.floor(fraction * GOAL_PERIOD_US * 1e-6 * clock_hz + 1e-6))
+
+
 def goal_fraction(ctx: dict) -> float:
     return GOAL_FRACTION_Q16_ANN if ctx.get("kind") == "ann" and ctx.get("width") == 16 else GOAL_FRACTION
 
@@ -119,7 +125,7 @@ def estimate(ops: dict, arithmetic: str, rom_reads: int, target: dict, fraction:
         periods.append({"Ts_us": ts, **{where: {**{f"percent_{k}": 100.0 * us[where][k] / ts for k in BASES},
                                                "headroom_us_worst": ts - us[where]["worst"]}
                                         for where in ("ram", "flash")}})
-    limit = fraction * GOAL_PERIOD_US * 1e-6 * clock
+    limit = goal_cycles(fraction, clock)
     return {"step": {k: step[k] for k in BASES}, "isr_entry_exit": {"best": ib, "worst": iw},
             "ram": ram, "flash": flash, "us": us, "periods": periods,
             "flash_model": {"speed_factor": factor, "wait_states": ws, "rom_reads": rom_reads},
@@ -571,10 +577,10 @@ def collect(fw_dir, *, target: str = DEFAULT_TARGET, measure: bool = True, m4: b
                        "flash_iqmath_speed_factor": tgt["memory"]["flash_iqmath_speed_factor"]},
             "periods_us": list(PERIODS_US),
             "goal": {"fraction": GOAL_FRACTION, "period_us": GOAL_PERIOD_US,
-                     "limit_cycles": GOAL_FRACTION * GOAL_PERIOD_US * 1e-6 * float(t["clock_hz"]),
+                     "limit_cycles": goal_cycles(GOAL_FRACTION, float(t["clock_hz"])),
                      "basis": "worst, code and tables in RAM, including ISR entry/exit",
                      "q16_ann_fraction": GOAL_FRACTION_Q16_ANN,
-                     "q16_ann_limit_cycles": GOAL_FRACTION_Q16_ANN * GOAL_PERIOD_US * 1e-6 * float(t["clock_hz"])},
+                     "q16_ann_limit_cycles": goal_cycles(GOAL_FRACTION_Q16_ANN, float(t["clock_hz"]))},
             "assumptions": list(ASSUMPTIONS), "measure_on_board": list(MEASURE_ON_BOARD),
             "before_kernels": {"worst_ram": dict(BEFORE_KERNELS), "note": BEFORE_KERNELS_NOTE,
                                "applies": (manifest.get("model") or {}).get("layers") == [15, 7]
