@@ -126,8 +126,13 @@ def test_small_envelope_end_to_end(small_model, tmp_path):
     assert out["profile"] == "hardware" and out["model_file"] == str(path)
     man = json.loads((fw / "manifest.json").read_text())
     assert man["mpc_options"]["delay_comp"] is True and man["model"]["profile"] == "hardware"
-    rep = json.loads(run_cli("sil", "--firmware", fw, "--loads", "R=10", "--delay", "--adc-bits", "12",
-                             "--t-end", "0.11", "--controllers", "ann_q16,ann_f32", "--json").stdout)
+    # no --delay: the firmware's network was trained for the delay, so sil applies it by default
+    p = run_cli("sil", "--firmware", fw, "--loads", "R=10", "--adc-bits", "12",
+                "--t-end", "0.11", "--controllers", "ann_q16,ann_f32", "--json")
+    rep = json.loads(p.stdout)
+    assert rep["realism"]["delay"] is True and "--delay on" in p.stderr
+    refused = run_cli("sil", "--firmware", fw, "--no-delay", "--t-end", "0.11", check=False)
+    assert refused.returncode == 2 and "one period late: add --delay" in refused.stderr
     a = rep["acceptance"]
     assert a["fixed_bit_exact"] and a["float32_unexplained"] == 0
     row = next(r for r in rep["rows"] if r["controller"] == "annmpc_ann_q16")

@@ -98,8 +98,13 @@ def cmd_firmware(a) -> int:
     if "tanh_table_decision_agreement" in manifest:
         print(f"  table tanh: max error {manifest['model']['tanh_max_error']:.2e}, decisions equal to exact tanh "
               f"on {100 * manifest['tanh_table_decision_agreement']:.3f} % of the training inputs")
-    print("next: `make sil` checks the C against Python, `annmpc selftest` runs the golden vectors on host and "
-          "Cortex-M4F, `make budget` estimates C28x cycles")
+    if Path(a.out).resolve() == Path(DEFAULT_FIRMWARE).resolve():
+        print("next: `make sil` checks the C against Python, `annmpc selftest` runs the golden vectors on host and "
+              "Cortex-M4F, `make budget` estimates C28x cycles")
+    else:                                   # the make targets read the default folder
+        print(f"next: `annmpc sil --firmware {a.out}` checks the C against Python, `annmpc selftest --firmware "
+              f"{a.out}` runs the golden vectors on host and Cortex-M4F, `annmpc budget --firmware {a.out}` "
+              "estimates C28x cycles")
     return 0
 
 

@@ -3,6 +3,7 @@ references (see annmpc.verify.sil). Exit status: 0 ok, 1 a hard failure (a fixed
 differs from its bit-exact emulation, or a float32 disagreement is not a near tie), 2 usage."""
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 from pathlib import Path
@@ -116,9 +117,17 @@ def cmd_sil(a) -> int:
     if a.pil and a.target != "host":
         raise UsageError("--pil and --target cortex-m4 exclude each other")
     check_pil_link_args(a)
-    realism = Realism(adc_bits=a.adc_bits, adc_v_fs=a.adc_v_fs, adc_i_fs=a.adc_i_fs, delay=a.delay,
-                          model_L=a.model_L, model_C=a.model_C)
     fw = Firmware(fw_dir, model_path=a.model)
+    delay = a.delay
+    if delay is None:
+        # the firmware's own case: a network trained for decisions applied one period late (the
+        # hardware profile) is verified with that delay, any other without it
+        delay = bool(fw.model.computation_delay)
+        if delay:
+            print("sil: --delay on: the network was trained for a DSP that applies each decision one period "
+                  "late (--no-delay to refuse)", file=sys.stderr)
+    realism = Realism(adc_bits=a.adc_bits, adc_v_fs=a.adc_v_fs, adc_i_fs=a.adc_i_fs, delay=delay,
+                      model_L=a.model_L, model_C=a.model_C)
     hardware = (fw.manifest.get("model") or {}).get("profile") == "hardware"
     if a.cases is not None and a.loads is not None:
         raise UsageError("--cases and --loads exclude each other")
@@ -206,12 +215,14 @@ def register(sub) -> None:
     p.add_argument("--t-end", type=si_arg, help="simulated time per run [s] (default: 0.07 s + the THD windows)")
     p.add_argument("--apply", choices=("c", "python"), default="c",
                    help="whose decision drives the plant in the lockstep (default c)")
-    g = p.add_argument_group("realism (all off by default)")
+    g = p.add_argument_group("realism (off by default; the delay: as the firmware's network was trained)")
     g.add_argument("--adc-bits", type=int_in(4, 24), help="quantise the measured phase currents/voltages with an ADC of "
                                                 "this many bits (the F28335 has 12)")
     g.add_argument("--adc-v-fs", type=si_arg, help="ADC voltage full scale +-V (default Vdc)")
     g.add_argument("--adc-i-fs", type=si_arg, help="ADC current full scale +-A (default 4 Vdc sqrt(C/L))")
-    g.add_argument("--delay", action="store_true", help="one-sample computation delay: decisions applied at k+1")
+    g.add_argument("--delay", action=argparse.BooleanOptionalAction, default=None,
+                   help="one-sample computation delay: decisions applied at k+1 (default: on when the firmware's "
+                        "network was trained for it, the hardware profile; off otherwise)")
     g.add_argument("--model-L", dest="model_L", type=si_arg,
                    help="the MPC controllers' model believes this filter L [H] (the plant keeps the case's)")
     g.add_argument("--model-C", dest="model_C", type=si_arg, help="the MPC controllers' model believes this C [F]")
