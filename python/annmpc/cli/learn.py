@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-import sys
 import time
 from pathlib import Path
 
@@ -10,7 +9,7 @@ from .common import UsageError, comma_list, int_in, print_json, si_arg
 
 
 def _progress_enabled(a) -> bool:
-    return not a.json and sys.stderr.isatty()
+    return not a.json
 
 
 def _check_out(path: str, suffix: str, flag: str) -> Path:

@@ -96,8 +96,8 @@ def _expert_text(o: dict) -> str:
 def _progress(total: int, disable: bool):
     if disable:
         return None, None
-    from tqdm import tqdm
-    bar = tqdm(total=total, unit="step", unit_scale=True, leave=False, mininterval=0.5, file=sys.stderr)
+    from ..progress import bar as progress_bar
+    bar = progress_bar(total, "sil", "step", unit_scale=True, mininterval=0.5)
     return bar, bar.update
 
 
@@ -157,7 +157,7 @@ def cmd_sil(a) -> int:
         backend = M4Backend()
     else:
         backend = None
-    bar, cb = _progress(total, a.no_progress or not sys.stderr.isatty())
+    bar, cb = _progress(total, a.no_progress)
     try:
         report = sil.run_sil(fw, cases, names, t_end=a.t_end, apply=a.apply, realism=realism,
                              thd_windows=a.thd_windows,

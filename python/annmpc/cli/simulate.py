@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 import time
 
 from ..fileio import jsonable
@@ -37,7 +36,7 @@ def cmd_simulate(a) -> int:
     controller = controller(params) if callable(controller) and not hasattr(controller, "step") else controller
     t0 = time.perf_counter()
     res = sim.run(params, load, controller, t_end, computation_delay=a.computation_delay, n_sub=a.n_sub,
-                  progress=_progress_bar(sim.n_samples(params, t_end), a.json or not sys.stderr.isatty()))
+                  progress=_progress_bar(sim.n_samples(params, t_end), a.json))
     wall = time.perf_counter() - t0
     out = sim.summary(res, thd_start=a.thd_start)
     out.update({"controller": ctrl_info, "case": case, "params": params.to_dict(), "load": load_to_dict(load),
@@ -96,8 +95,8 @@ def _save_npz(path, res, summary_dict) -> None:
 def _progress_bar(total: int, disable: bool):
     if disable:
         return None
-    from tqdm import tqdm
-    bar = tqdm(total=total, unit="step", leave=False, mininterval=0.3)
+    from ..progress import bar as progress_bar
+    bar = progress_bar(total, "simulate", "step")
 
     def cb(k, n):
         if k % 256 == 0 or k == n - 1:

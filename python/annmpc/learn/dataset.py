@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -344,9 +343,8 @@ def _mp_context():
 def _progress(total: int, enabled: bool, desc: str):
     if not enabled:
         return None, lambda n: None
-    from tqdm import tqdm
-    bar = tqdm(total=total, unit="sample", unit_scale=True, desc=desc, file=sys.stderr,
-               leave=False, mininterval=0.3, dynamic_ncols=True)
+    from ..progress import bar as progress_bar
+    bar = progress_bar(total, desc, "sample", unit_scale=True)
     return bar, bar.update
 
 

@@ -78,7 +78,7 @@ def _dataset(cache: Path, only: int, quiet: bool, workers: int):
         return ds, path
     log(f"dataset: running the FS-MPC expert over {len(conds)} training conditions ...", quiet)
     t0 = time.perf_counter()
-    ds = build_dataset(conds, progress=not quiet and sys.stderr.isatty(), workers=workers)
+    ds = build_dataset(conds, progress=not quiet, workers=workers)
     ds.save(path)
     log(f"dataset: {len(ds.y)} samples in {time.perf_counter() - t0:.1f} s -> {path}", quiet)
     return ds, path
@@ -106,7 +106,7 @@ def ensure_model(cache: Path, only: int = 70, *, hidden: int = 15, seed: int = 0
         return path, ds
     log(f"train: {hidden} hidden units, SCG, seed {seed}, {len(ds.y)} samples ...", quiet)
     t0 = time.perf_counter()
-    res = train(ds, cfg, progress=not quiet and sys.stderr.isatty())
+    res = train(ds, cfg, progress=not quiet)
     res.model.save(path)
     log(f"train: test accuracy {res.metrics['test_accuracy']:.4f} in {time.perf_counter() - t0:.1f} s -> {path}", quiet)
     _used(cache, dpath, path, quiet=quiet)
@@ -144,10 +144,10 @@ def ensure_hardware_model(cache: Path, spec, *, quiet: bool = False, workers: in
     else:
         log(f"dataset: the delay-compensated FS-MPC (horizon {spec.horizon}) over {len(envelope(spec))} runs of "
             f"the plant's envelope ...", quiet)
-        ds = expert_dataset(spec, workers=workers, progress=not quiet and sys.stderr.isatty())
+        ds = expert_dataset(spec, workers=workers, progress=not quiet)
         ds.save(dpath)
         log(f"dataset: {len(ds.y)} samples in {time.perf_counter() - t0:.1f} s -> {dpath}", quiet)
-    model, report = train_hardware(spec, workers=workers, progress=not quiet and sys.stderr.isatty(),
+    model, report = train_hardware(spec, workers=workers, progress=not quiet,
                                    log=lambda m: log(m, quiet), dataset=ds, dataset_s=time.perf_counter() - t0)
     model.meta["dataset"] = {"sha256": ds.sha256, "path": str(dpath), "samples": int(ds.n_samples)}
     model.save(mpath)

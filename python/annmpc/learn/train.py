@@ -51,7 +51,6 @@ artifact the controller runs, not by the torch graph.
 from __future__ import annotations
 
 import math
-import sys
 import time
 from dataclasses import dataclass, field, replace
 
@@ -262,9 +261,8 @@ def train(ds, cfg: TrainConfig = TrainConfig(), *, progress: bool = False, split
         es.update(0, record()["val"][0])
         bar = None
         if progress:
-            from tqdm import tqdm
-            bar = tqdm(total=cfg.epochs, desc=f"{cfg.optimizer} H={cfg.hidden}", unit="epoch", file=sys.stderr,
-                       leave=False, mininterval=0.3, dynamic_ncols=True)
+            from ..progress import bar as progress_bar
+            bar = progress_bar(cfg.epochs, f"{cfg.optimizer} H={cfg.hidden}", "epoch")
         stop, epoch, grad_norm = "maximum epochs", 0, math.inf
         try:
             for epoch in range(1, cfg.epochs + 1):

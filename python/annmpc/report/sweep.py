@@ -17,8 +17,8 @@ from ..errors import ConfigError
 def _bar(total: int, enabled: bool, desc: str):
     if not enabled:
         return None
-    from tqdm import tqdm
-    return tqdm(total=total, desc=desc, unit="task", leave=False)
+    from ..progress import bar
+    return bar(total, desc, "task")
 
 
 def run_tasks(fn: Callable, items: Iterable, *, workers: int = 2, scheduler: str | None = None,
