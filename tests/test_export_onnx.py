@@ -117,11 +117,14 @@ def test_without_onnx_a_one_line_error(imported, tmp_path):
 
 def test_bad_options_one_line_errors(imported, tmp_path):
     _d, mpath = imported
-    for args, msg in ((("--outputs", "probabilities"), "must include logits"),
-                      (("--outputs", "logits,argmax"), "must include logits"),
+    for args, msg in ((("--outputs", "logits,argmax"), "at most once, got logits,argmax"),
+                      (("--outputs", "decision,decision"), "at most once"),
                       (("--model", tmp_path / "none.json"), "not found")):
         kw = dict(zip(args[::2], args[1::2]))
         p = run_cli("export", "--onnx", tmp_path / "x.onnx", "--model", kw.pop("--model", mpath), *sum(kw.items(), ()),
                     check=False)
         assert p.returncode == 2 and msg in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
     assert not (tmp_path / "x.onnx").exists()
+    # logits is always an output: added when --outputs leaves it out
+    p = run_cli("export", "--onnx", tmp_path / "y.onnx", "--model", mpath, "--outputs", "decision", "--json")
+    assert json.loads(p.stdout)["outputs"] == ["logits", "decision"]

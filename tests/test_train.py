@@ -280,3 +280,15 @@ def test_delay_feature_model_runs_in_the_loop():
     res = run(c.params, c.load, ANNController(r.model), 0.002)
     X16 = np.concatenate((res.inputs, np.vstack((np.zeros(8), res.inputs[:-1]))), axis=1)
     assert np.array_equal(res.decisions, r.model.predict(X16))
+
+
+def test_rotation_override_of_a_model_is_warned(tiny, tmp_path):
+    """An ANN model simulates with its training rotation; an explicit other --rotation is said."""
+    from conftest import run_cli
+    path = tmp_path / "m.json"
+    train(tiny, TrainConfig(hidden=4, epochs=3)).model.save(path)
+    base = ("simulate", "--controller", "ann", "--model", path, "--t-end", "0.11", "--json")
+    assert "warning" not in run_cli(*base).stderr
+    assert "warning" not in run_cli(*base, "--rotation", "paper").stderr
+    p = run_cli(*base, "--rotation", "positive")
+    assert "--rotation positive overrides the rotation the network was trained on (paper)" in p.stderr

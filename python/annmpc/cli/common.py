@@ -99,6 +99,10 @@ def plant_from_args(a, *, default_rotation: str | None = None):
                               ("f", a.f), ("R_f", a.R_f), ("rotation", a.rotation)) if v is not None}
     if "rotation" not in over and default_rotation:
         over["rotation"] = default_rotation
+    elif default_rotation and over["rotation"] != default_rotation:
+        import sys
+        print(f"warning: --rotation {over['rotation']} overrides the rotation the network was trained on "
+              f"({default_rotation}): its inputs see a reference turning the other way", file=sys.stderr)
     params = SystemParams(**{**base.to_dict(), **over})
     kind = a.load or (load.kind if load is not None else "resistive")
     if kind == "resistive":

@@ -11,7 +11,7 @@ def cmd_export(a) -> int:
     from ..codegen import onnx_export as ox
     from ..control.ann import load_model_file
     from ..fileio import write_bytes
-    outputs = tuple(comma_list(a.outputs))
+    outputs = ox.resolve_outputs(comma_list(a.outputs))
     mpath = Path(a.model)
     if not mpath.is_file():
         raise UsageError(f"model {mpath} not found")
@@ -51,7 +51,7 @@ def register(sub) -> None:
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32",
                    help="tensor type of the graph (default float32; float64 to check the float64 reference)")
     p.add_argument("--outputs", default="logits,decision",
-                   help="comma-separated graph outputs among logits (always), probabilities, decision "
-                        "(default logits,decision)")
+                   help="comma-separated graph outputs among logits (always: added when not listed), probabilities, "
+                        "decision (default logits,decision)")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=cmd_export)

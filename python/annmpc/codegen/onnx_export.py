@@ -68,15 +68,23 @@ def doc_string(model: ANNModel, outputs) -> str:
             + f". {state_rule(model)}.")
 
 
+def resolve_outputs(outputs) -> tuple:
+    """The graph's outputs: ``logits`` first (added when not listed: every graph has it), then the
+    others in the order given; one-line ConfigError on an unknown or repeated name."""
+    outputs = tuple(outputs)
+    bad = [o for o in outputs if o not in OUTPUTS]
+    if bad or len(set(outputs)) != len(outputs):
+        raise ConfigError(f"--outputs lists each of {', '.join(OUTPUTS)} at most once, got {','.join(outputs)}")
+    return ("logits",) + tuple(o for o in outputs if o != "logits")
+
+
 def build(model: ANNModel, *, dtype: str = "float32", outputs=DEFAULT_OUTPUTS, model_sha256: str = ""):
     """The onnx.ModelProto of ``model`` (checked with onnx.checker, full check)."""
     onnx = require_onnx()
     from onnx import TensorProto, helper, numpy_helper
     if dtype not in ("float32", "float64"):
         raise ConfigError(f"--dtype must be float32 or float64, got {dtype!r}")
-    outputs = tuple(outputs)
-    if "logits" not in outputs or any(o not in OUTPUTS for o in outputs) or len(set(outputs)) != len(outputs):
-        raise ConfigError(f"--outputs must include logits and list each of {', '.join(OUTPUTS)} at most once")
+    outputs = resolve_outputs(outputs)
     np_t = np.dtype(dtype)
     elem = TensorProto.FLOAT if dtype == "float32" else TensorProto.DOUBLE
     const = lambda a, name: numpy_helper.from_array(np.ascontiguousarray(np.asarray(a, float).astype(np_t)), name)  # noqa: E731
