@@ -103,3 +103,100 @@ def test_commands_default_blas_to_one_thread(given, expect):
             "print('numpy' in sys.modules, os.environ['OPENBLAS_NUM_THREADS'])\n")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=env, check=True)
     assert p.stdout.split()[-2:] == ["False", expect], p.stdout
+
+
+@pytest.mark.parametrize("args", [("simulate", "--vref", "0"), ("simulate", "--load", "open", "--vref", "0"),
+                                  ("simulate", "--case", "S1", "--vref", "0")])
+def test_a_zero_reference_is_refused_with_its_range(args, tmp_path):
+    p = run_cli(*args, "--save", tmp_path / "x.npz", check=False)
+    _one_line_error(p, "Vref = 0 V", "(0 V, 100 kV]")
+    assert not list(tmp_path.iterdir())
+
+
+def test_firmware_checks_the_reference_and_the_declared_ranges_before_any_work(tmp_path):
+    out, cache = tmp_path / "fw", tmp_path / "cache"
+    for args, needles in ((["--profile", "hardware", "--vref", "0"], ("Vref = 0 V",)),
+                          (["--i-range", "-1"], ("argument --i-range", "> 0 A", "'-1'")),
+                          (["--v-range", "0"], ("argument --v-range", "> 0 V", "'0'")),
+                          (["--v-range", "nan"], ("argument --v-range",)),
+                          (["--v-range", "20k"], ("|v| range 20000 V", "Q16", "--v-range")),
+                          (["--Vdc", "30k", "--vref", "200"], ("|v| range 30000 V", "Q16")),
+                          (["--margin", "0.2"], ("argument --margin", "[0.5, 100]")),
+                          (["--margin", "lots"], ("argument --margin", "cannot read 'lots'"))):
+        p = run_cli("firmware", *args, "--out", out, "--cache", cache, check=False)
+        _one_line_error(p, *needles)
+    assert not out.exists() and not cache.exists()          # no dataset, no model, no C
+
+
+def test_an_explicit_declared_range_is_never_replaced():
+    from annmpc.codegen import mpc_gen
+    from annmpc.control.mpc import MPCOptions
+    P = SystemParams()
+    ctx = mpc_gen.fixed_context(P, MPCOptions(), "x", v_range=300.0, i_range=40.0)
+    assert (ctx["v_range"], ctx["i_range"]) == (300.0, 40.0)
+    assert mpc_gen.fixed_context(P, MPCOptions(), "x")["v_range"] == mpc_gen.default_ranges(P)[0]
+    for kw in (dict(v_range=0.0), dict(i_range=-1.0), dict(i_range=float("inf"))):
+        with pytest.raises(ValueError, match="declared"):
+            mpc_gen.fixed_context(P, MPCOptions(), "x", **kw)
+
+
+@pytest.mark.parametrize("args, needles", [
+    (("--R", "25x"), ("argument --R", "cannot read '25x'", "ohm")),
+    (("--Ts", "1e-3x"), ("argument --Ts", "cannot read '1e-3x'", "unit s")),
+    (("--C", "40mH"), ("argument --C", "cannot read '40mH'", "unit F")),
+    (("--Ts", "-25u"), ("Ts = -25 us", "[1 us, 1 ms]")),
+    (("--L", "-3mH"), ("L = -3 mH",)),
+    (("--Ts", "-1e-3"), ("Ts = -1 ms",)),
+    (("--controler", "ann"), ("annmpc simulate: error: unrecognized arguments: --controler",
+                              "(see annmpc simulate --help)")),
+])
+def test_simulate_reads_values_strictly_and_names_the_option(args, needles, tmp_path):
+    p = run_cli("simulate", *args, "--save", tmp_path / "x.npz", check=False)
+    _one_line_error(p, *needles)
+    assert not list(tmp_path.iterdir())
+
+
+def test_values_with_a_unit_or_a_minus_sign_reach_every_command():
+    from annmpc.cli import build_parser
+    a = build_parser("sil").parse_args(["sil", "--model-L", "-3m", "--adc-v-fs", "1kV", "--t-end", "20ms"])
+    assert (a.model_L, a.adc_v_fs, a.t_end) == (-3e-3, 1e3, pytest.approx(20e-3))
+    a = build_parser("simulate").parse_args(["simulate", "--R", "10meg", "--C", "40uF", "--Ts", "25us",
+                                             "--R-f", "-0.1", "--lambda-u", "-1k"])
+    assert (a.R, a.C, a.Ts, a.R_f, a.lambda_u) == (10e6, pytest.approx(40e-6), pytest.approx(25e-6), -0.1, -1e3)
+
+
+def test_sil_reports_a_negative_model_l_with_its_range(tmp_path):
+    p = run_cli("sil", "--firmware", tmp_path, "--model-L", "-3m", check=False)
+    _one_line_error(p, "annmpc sil: error: --model-L must be in (0, 1], got -0.003")
+
+
+def test_sweep_mismatch_needs_monte_carlo(tmp_path):
+    cond = tmp_path / "c.toml"
+    cond.write_text('[[conditions]]\nname = "r10"\nt_end = 0.11\nload = { kind = "resistive", R = 10 }\n')
+    out = tmp_path / "rows.json"
+    for args, needles in ((["--mismatch-L", "0.2"], ("--monte-carlo N",)),
+                          (["--mismatch-C", "0.1"], ("--monte-carlo N",)),
+                          (["--monte-carlo", "2", "--mismatch-L", "-0.2"], ("argument --mismatch-L", ">= 0"))):
+        p = run_cli("sweep", "--conditions", cond, *args, "--out", out, check=False)
+        _one_line_error(p, *needles)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("text, needles", [
+    ('params = { Vref = 0 }', ("condition 1 (a)", "Vref = 0 V", "(0 V, 100 kV]")),
+    ('params = { Ts = "25q" }', ("params.Ts", "cannot read '25q'", "unit s")),
+])
+def test_sweep_condition_file_errors(tmp_path, text, needles):
+    cond = tmp_path / "c.toml"
+    cond.write_text(f'[[conditions]]\nname = "a"\nt_end = 0.11\n{text}\nload = {{ kind = "open" }}\n')
+    p = run_cli("sweep", "--conditions", cond, "--out", tmp_path / "rows.json", check=False)
+    _one_line_error(p, *needles)
+    assert not (tmp_path / "rows.json").exists()
+
+
+@pytest.mark.parametrize("flag", ["--matlab", "--mat"])
+def test_import_says_a_directory_is_a_directory(tmp_path, flag):
+    out = tmp_path / "model.json"
+    p = run_cli("import", flag, tmp_path, "--out", out, check=False)
+    _one_line_error(p, "is a directory")
+    assert not out.exists()

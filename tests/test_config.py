@@ -10,9 +10,28 @@ from annmpc.physics.units import parse_si
 
 
 @pytest.mark.parametrize("text,value", [("25u", 25e-6), ("2.5m", 2.5e-3), ("3k", 3e3), ("1e-3", 1e-3),
-                                        ("10M", 10e6), ("40uF", 40e-6), ("500", 500.0), ("-1", -1.0)])
+                                        ("10M", 10e6), ("10meg", 10e6), ("10MEG", 10e6), ("500", 500.0),
+                                        ("-1", -1.0), ("-25u", -25e-6), ("5\u00b5", 5e-6), ("5\u03bc", 5e-6)])
 def test_parse_si(text, value):
     assert parse_si(text) == pytest.approx(value, rel=1e-12)
+
+
+@pytest.mark.parametrize("text,unit,value", [
+    ("40uF", "F", 40e-6), ("40 uF", "F", 40e-6), ("25us", "s", 25e-6), ("2s", "s", 2.0), ("2.5mH", "H", 2.5e-3),
+    ("10kohm", "ohm", 10e3), ("10 kOhm", "ohm", 10e3), ("10k\u03a9", "ohm", 10e3), ("10k\u2126", "ohm", 10e3),
+    ("10megohm", "ohm", 10e6), ("0.5kV", "V", 500.0), ("3mA", "A", 3e-3), ("50Hz", "Hz", 50.0), ("1kHz", "Hz", 1e3),
+    ("25u", "s", 25e-6), ("3V2", "V^2", 3.0)])
+def test_parse_si_takes_the_quantitys_own_unit(text, unit, value):
+    assert parse_si(text, unit) == pytest.approx(value, rel=1e-12)
+
+
+@pytest.mark.parametrize("text,unit", [("25x", "ohm"), ("1e-3x", "s"), ("40mH", "F"), ("25q", "s"),
+                                       ("40uF", ""), ("2.5ms", "H"), ("10kohms", "ohm"), ("25 u x", "s"), ("5K", ""),
+                                       ("nanF", "F"), ("1e", "")])
+def test_parse_si_rejects_other_units_and_stray_letters(text, unit):
+    with pytest.raises(ConfigError, match=rf"^params\.X: cannot read '{text}': .*SI prefix.*"
+                                          + (f"the unit {unit}" if unit else "no unit")):
+        parse_si(text, unit, "params.X")
 
 
 def test_parse_si_rejects_garbage():
@@ -22,7 +41,8 @@ def test_parse_si_rejects_garbage():
 
 
 @pytest.mark.parametrize("kw", [dict(L=-1), dict(Ts=0), dict(Ts=2e-3), dict(C=float("nan")), dict(Vdc=0),
-                                dict(Vref=400.0), dict(rotation="sideways"), dict(L=2.0)])
+                                dict(Vref=0.0), dict(Vref=-1.0), dict(Vref=400.0), dict(rotation="sideways"),
+                                dict(L=2.0)])
 def test_params_validation(kw):
     with pytest.raises(ConfigError):
         SystemParams(**kw)

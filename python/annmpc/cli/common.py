@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import re
 from pathlib import Path
 
 from ..errors import ConfigError
 from ..fileio import jsonable
 from ..physics.loads import RECT_LS_DEFAULT, RECT_RS_DEFAULT, RL, OpenCircuit, Rectifier, Resistive
+from ..physics.params import RANGES as PARAM_RANGES
 from ..physics.params import SystemParams
 from ..physics.units import parse_si
 
@@ -22,17 +25,58 @@ class UsageError(ConfigError):
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse with a one-line error (the usage block is one --help away)."""
+    """argparse with a one-line error (the usage block is one --help away). A token that starts
+    like a negative number ('-25u', '-1e-3', '-3mH') is a value, not an option, so that the option
+    it follows reports its range; a subcommand's parser reports its own unknown options."""
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        # argparse's own pattern takes only '-3' and '-.5' as values (no option here looks like a number)
+        self._negative_number_matcher = re.compile(r"^-(?:\d|\.\d|inf|nan)", re.IGNORECASE)
 
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
+    def add_subparsers(self, **kw):
+        kw.setdefault("parser_class", CommandParser)
+        return super().add_subparsers(**kw)
 
-def si_arg(text):
-    try:
-        return parse_si(text)
-    except ConfigError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
+
+class CommandParser(Parser):
+    """A subcommand's parser. argparse leaves a subcommand's unknown options to the top-level
+    parser, whose error names ``annmpc`` and its help: this one names the subcommand."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        ns, extras = super().parse_known_args(args, namespace)
+        if extras:
+            self.error(f"unrecognized arguments: {' '.join(extras)}")
+        return ns, extras
+
+
+def si_value(unit: str = "", lo: float | None = None, hi: float = math.inf, *, lo_open: bool = True):
+    """An argparse type: a number with an optional SI prefix and optionally ``unit`` ('25u',
+    '25us'; units.parse_si), and with ``lo``: finite and in (lo, hi] ([lo, hi] if not lo_open),
+    checked while parsing (before any work starts)."""
+    def parse(text):
+        try:
+            v = parse_si(text, unit)
+        except ConfigError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+        if lo is not None and not (math.isfinite(v) and (lo < v if lo_open else lo <= v) and v <= hi):
+            if math.isfinite(hi):
+                accepted = f"in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+            else:
+                accepted = f"{'>' if lo_open else '>='} {lo:g}"
+            raise argparse.ArgumentTypeError(f"must be {accepted}{' ' + unit if unit else ''}, got {text!r}")
+        return v
+    parse.__name__ = f"number{' [' + unit + ']' if unit else ''}"
+    return parse
+
+
+def _field(name: str, ranges: dict = PARAM_RANGES):
+    """si_value for a field of SystemParams (or of the load class whose RANGES are given): the
+    unit its range table gives."""
+    return si_value(ranges[name][3])
 
 
 def int_in(lo: int, hi: int):
@@ -59,30 +103,33 @@ def print_json(obj) -> None:
 
 
 def add_plant_args(p: argparse.ArgumentParser, *, with_case: bool = True) -> None:
-    g = p.add_argument_group("operating point (SI units; SI prefixes accepted: 25u, 2.5m, 3k)")
+    g = p.add_argument_group("operating point (SI units; SI prefixes and the unit accepted: 25u, 25us, 2.5m, 3k)")
     if with_case:
         g.add_argument("--case", help="start from a named case: S1..S50 (Table III) or T1..T70 (training); "
                                       "explicit options below override its values")
-    g.add_argument("--Ts", type=si_arg, help="sampling period [s] (default 30u)")
-    g.add_argument("--L", type=si_arg, help="filter inductance [H] (default 2m)")
-    g.add_argument("--C", type=si_arg, help="filter capacitance [F] (default 40u)")
-    g.add_argument("--Vdc", type=si_arg, help="DC-link voltage [V] (default 500)")
-    g.add_argument("--vref", type=si_arg, help="reference amplitude, phase peak [V] (default 200)")
-    g.add_argument("--f", type=si_arg, help="reference frequency [Hz] (default 50)")
-    g.add_argument("--R-f", dest="R_f", type=si_arg, help="filter inductor resistance [ohm] (default 0)")
+    g.add_argument("--Ts", type=_field("Ts"), help="sampling period [s] (default 30u)")
+    g.add_argument("--L", type=_field("L"), help="filter inductance [H] (default 2m)")
+    g.add_argument("--C", type=_field("C"), help="filter capacitance [F] (default 40u)")
+    g.add_argument("--Vdc", type=_field("Vdc"), help="DC-link voltage [V] (default 500)")
+    g.add_argument("--vref", type=_field("Vref"), help="reference amplitude, phase peak [V] (default 200)")
+    g.add_argument("--f", type=_field("f"), help="reference frequency [Hz] (default 50)")
+    g.add_argument("--R-f", dest="R_f", type=_field("R_f"), help="filter inductor resistance [ohm] (default 0)")
     g.add_argument("--rotation", choices=("positive", "paper"),
                    help="reference rotation: positive sequence (default) or the paper data's "
                         "(vref_alpha = Vref sin wt, vref_beta = Vref cos wt)")
     g.add_argument("--load", choices=("resistive", "open", "rl", "rectifier"),
                    help="load type (default resistive, or the case's)")
-    g.add_argument("--R", type=si_arg, help="load resistance [ohm] (resistive, rl; default 10)")
-    g.add_argument("--L-load", dest="L_load", type=si_arg, help="load inductance [H] (rl)")
-    g.add_argument("--R-nl", dest="R_nl", type=si_arg, help="rectifier DC-side resistance [ohm]")
-    g.add_argument("--C-nl", dest="C_nl", type=si_arg, help="rectifier DC-side capacitance [F]")
-    g.add_argument("--R-s", dest="R_s", type=si_arg, help=f"rectifier AC-side series resistance [ohm] "
-                                                     f"(default {RECT_RS_DEFAULT:g})")
-    g.add_argument("--L-s", dest="L_s", type=si_arg, help=f"rectifier AC-side series inductance [H] "
-                                                     f"(default {RECT_LS_DEFAULT:g})")
+    g.add_argument("--R", type=_field("R", Resistive.RANGES),
+                   help="load resistance [ohm] (resistive, rl; default 10)")
+    g.add_argument("--L-load", dest="L_load", type=_field("L_load", RL.RANGES), help="load inductance [H] (rl)")
+    g.add_argument("--R-nl", dest="R_nl", type=_field("R_nl", Rectifier.RANGES),
+                   help="rectifier DC-side resistance [ohm]")
+    g.add_argument("--C-nl", dest="C_nl", type=_field("C_nl", Rectifier.RANGES),
+                   help="rectifier DC-side capacitance [F]")
+    g.add_argument("--R-s", dest="R_s", type=_field("R_s", Rectifier.RANGES),
+                   help=f"rectifier AC-side series resistance [ohm] (default {RECT_RS_DEFAULT:g})")
+    g.add_argument("--L-s", dest="L_s", type=_field("L_s", Rectifier.RANGES),
+                   help=f"rectifier AC-side series inductance [H] (default {RECT_LS_DEFAULT:g})")
 
 
 def plant_from_args(a, *, default_rotation: str | None = None):
@@ -141,7 +188,7 @@ def add_mpc_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--horizon", type=int_in(1, 3), default=1,
                    help="prediction horizon 1, 2 or 3: every one of the 7^N vector sequences is costed, the first "
                         "vector of the best is applied (default 1)")
-    g.add_argument("--lambda-u", dest="lambda_u", type=si_arg, default=0.0, metavar="V2",
+    g.add_argument("--lambda-u", dest="lambda_u", type=si_value("V^2"), default=0.0, metavar="V2",
                    help="switching effort [V^2]: add lambda_u x (inverter legs that switch) for every transition of "
                         "the sequence, the first from the vector chosen last step (default 0)")
     g.add_argument("--measured-io", action="store_true", help="use the measured load current instead of the estimate")
@@ -156,7 +203,7 @@ def mpc_options_from_args(a):
 def add_pil_link_args(g) -> None:
     """Serial-link options of a PIL target (``annmpc sil --pil``, ``annmpc selftest --targets pil``)."""
     g.add_argument("--baud", type=int_in(300, 12_000_000), default=115200, help="PIL baud rate (default 115200)")
-    g.add_argument("--pil-timeout", type=si_arg, default=2.0, metavar="S",
+    g.add_argument("--pil-timeout", type=si_value("s"), default=2.0, metavar="S",
                    help="PIL: seconds to wait for each reply (default 2)")
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from ..errors import ConfigError
 from .common import (DEFAULT_CACHE, DEFAULT_FIRMWARE, UsageError, add_mpc_args, add_plant_args, int_in,
-                     mpc_options_from_args, plant_from_args, print_json, si_arg)
+                     mpc_options_from_args, plant_from_args, print_json, si_value)
 
 PAPER_MARGIN = 2.0           # fixed-point ANN: declared input range = training range x margin
 HARDWARE_MARGIN = 1.5
@@ -32,10 +32,15 @@ def _hardware_spec(a, params):
 
 def cmd_firmware(a) -> int:
     from ..codegen.firmware import FirmwareOptions
+    from ..codegen.mpc_gen import declared_ranges
     from ..control.ann import check_use, load_model_file
     from ..control.mpc import MPCOptions
     from ..verify.golden import generate_firmware
     params, _load, _case, _t = plant_from_args(a)
+    try:                              # the fixed MPC's input ranges, explicit or the plant's defaults
+        declared_ranges(params, a.v_range, a.i_range)
+    except ValueError as e:
+        raise UsageError(f"fixed-point MPC: {e}: set --v-range / --i-range") from None
     if a.profile == "paper" and (a.rated_R is not None or a.dagger_rounds is not None or a.features is not None):
         raise UsageError("--rated-R, --dagger-rounds and --features apply to --profile hardware")
     spec = _hardware_spec(a, params) if a.profile == "hardware" and not a.model else None
@@ -64,8 +69,6 @@ def cmd_firmware(a) -> int:
         # a hardware network's envelope is its plant's whole operating range (start-ups and load
         # steps included): 50 % headroom; measured at h3, q16 vs float 99.4 % instead of 98.9 %
         a.margin = HARDWARE_MARGIN if model.profile == "hardware" else PAPER_MARGIN
-    if not 0.5 <= a.margin <= 100:
-        raise UsageError(f"--margin must be in [0.5, 100], got {a.margin:g}")
     opts = FirmwareOptions(tanh=a.tanh, margin=a.margin, mpc=mpc, v_range=a.v_range, i_range=a.i_range)
     try:
         manifest = generate_firmware(model, params, a.out, opts, model_sha256=sha, extra=extra,
@@ -116,7 +119,7 @@ def register(sub) -> None:
                         "for this plant's operating envelope, one-period delay, inputs incl. the previous "
                         "sample and the vector being applied")
     p.add_argument("--model", help="use this model.json instead of the cached default")
-    p.add_argument("--rated-R", dest="rated_R", type=si_arg,
+    p.add_argument("--rated-R", dest="rated_R", type=si_value("ohm"),
                    help="hardware profile: rated resistive load [ohm] of the envelope (default 10)")
     p.add_argument("--dagger-rounds", type=int_in(0, 10),
                    help="hardware profile: DAgger rounds (the network drives, the expert relabels; default 1)")
@@ -131,13 +134,15 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int_in(0, 2**63 - 1), default=0, help="training seed of the default model (default 0)")
     p.add_argument("--tanh", choices=("table", "libm"), default="table",
                    help="float ANN activation: table + linear interpolation (default) or libm tanhf")
-    p.add_argument("--margin", type=float,
-                   help="fixed-point ANN: declared input range = training range x margin (default 2; 1.5 for a "
-                        "hardware network, whose training covers its plant's envelope)")
+    p.add_argument("--margin", type=si_value(lo=0.5, hi=100.0, lo_open=False),
+                   help="fixed-point ANN: declared input range = training range x margin, in [0.5, 100] (default 2; "
+                        "1.5 for a hardware network, whose training covers its plant's envelope)")
     p.add_argument("--golden-steps", type=int_in(10, 4000), default=256,
                    help="self-test: golden input vectors per controller (default 256)")
-    p.add_argument("--v-range", type=si_arg, help="fixed-point MPC: declared |v| range [V] (default Vdc)")
-    p.add_argument("--i-range", type=si_arg, help="fixed-point MPC: declared |i| range [A] (default 4 Vdc sqrt(C/L))")
+    p.add_argument("--v-range", type=si_value("V", lo=0.0),
+                   help="fixed-point MPC: declared |v| range [V], > 0 (default Vdc)")
+    p.add_argument("--i-range", type=si_value("A", lo=0.0),
+                   help="fixed-point MPC: declared |i| range [A], > 0 (default 4 Vdc sqrt(C/L))")
     add_plant_args(p)
     add_mpc_args(p)
     p.add_argument("--json", action="store_true", help="print a JSON summary")

@@ -11,6 +11,9 @@ def cmd_import(a) -> int:
     from ..control import matlab
     from ..control.genfunction import read_genfunction
     src = Path(a.matlab or a.mat)
+    if src.is_dir():
+        raise UsageError(f"{src} is a directory: --{'matlab' if a.matlab else 'mat'} takes a "
+                         f"{'genFunction .m' if a.matlab else '.mat'} file")
     if not src.is_file():
         raise UsageError(f"{src}: file not found")
     net = read_genfunction(src) if a.matlab else matlab.read_mat(src)

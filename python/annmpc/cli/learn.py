@@ -1,12 +1,11 @@
 """``annmpc dataset`` and ``annmpc train``: the expert's data and the network that imitates it."""
 from __future__ import annotations
 
-import math
 import sys
 import time
 from pathlib import Path
 
-from .common import UsageError, comma_list, int_in, print_json, si_arg
+from .common import UsageError, comma_list, int_in, print_json, si_value
 
 
 def _progress_enabled(a) -> bool:
@@ -138,12 +137,7 @@ def cmd_train(a) -> int:
 
 
 # ---------------------------------------------------------------------------- registration
-def _nonneg_float(text):
-    v = si_arg(text)
-    if not (math.isfinite(v) and v >= 0):
-        import argparse
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
-    return v
+_nonneg_float = si_value(lo=0.0, lo_open=False)
 
 
 def register(sub) -> None:

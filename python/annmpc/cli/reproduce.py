@@ -6,7 +6,7 @@ import time
 from pathlib import Path
 
 from .. import __version__
-from .common import DEFAULT_CACHE, UsageError, comma_list, int_in, print_json
+from .common import DEFAULT_CACHE, UsageError, comma_list, int_in, print_json, si_value
 
 DEFAULT_OUT = Path("build") / "reproduce"
 
@@ -31,8 +31,6 @@ def cmd_reproduce(a) -> int:
         raise UsageError(f"unknown controller(s) {', '.join(bad)} (choose from {', '.join(ALL_CONTROLLERS)})")
     if "ann_paper" in controllers and not a.paper_dataset:
         raise UsageError("controller ann_paper needs --paper-dataset DIR")
-    if not 0.11 <= a.t_end <= 10:
-        raise UsageError("--t-end must be in [0.11, 10] s (the THD window ends at 0.11 s)")
     waveforms = parse_case_list(a.figures) if a.figures else []
     quiet = a.json
     models = {}
@@ -75,13 +73,14 @@ def cmd_sweep(a) -> int:
     from ..fileio import write_json
     from ..physics.conditions import load_conditions_file
     from ..report.sweep import run_tasks
-    conds = load_conditions_file(a.conditions)
     if a.controller == "ann" and not a.model:
         raise UsageError("--controller ann needs --model model.json")
-    if a.monte_carlo < 0 or a.mismatch_L < 0 or a.mismatch_C < 0:
-        raise UsageError("--monte-carlo and the mismatch spreads must be >= 0")
     if (a.mismatch_L or a.mismatch_C) and a.controller != "mpc":
         raise UsageError("model mismatch applies to --controller mpc (the ANN has no model)")
+    if (a.mismatch_L or a.mismatch_C) and not a.monte_carlo:
+        raise UsageError("--mismatch-L and --mismatch-C are the spreads of the Monte-Carlo samples: they need "
+                         "--monte-carlo N (N samples per condition)")
+    conds = load_conditions_file(a.conditions)
     rng = np.random.default_rng(a.seed)
     tasks = []
     for c in conds:
@@ -123,7 +122,8 @@ def register(sub) -> None:
                    help=f"comma list from {', '.join(ALL_CONTROLLERS)} (default {','.join(DEFAULT_CONTROLLERS)})")
     p.add_argument("--paper-dataset", metavar="DIR", help="also train on the published data (controller ann_paper)")
     p.add_argument("--figures", default="S1,S20,S33,S49", help="cases to draw waveforms of (default S1,S20,S33,S49)")
-    p.add_argument("--t-end", type=float, default=0.14, help="simulated time per case [s] (default 0.14)")
+    p.add_argument("--t-end", type=si_value("s", 0.11, 10.0, lo_open=False), default=0.14,
+                   help="simulated time per case [s], in [0.11, 10] (the THD window ends at 0.11 s; default 0.14)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
     p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"dataset/model cache (default {DEFAULT_CACHE})")
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
@@ -139,8 +139,10 @@ def register(sub) -> None:
     s.add_argument("--controller", choices=("mpc", "ann"), default="mpc")
     s.add_argument("--model", help="model.json for --controller ann")
     s.add_argument("--monte-carlo", type=int_in(0, 100_000), default=0, metavar="N", help="N mismatch samples per condition")
-    s.add_argument("--mismatch-L", type=float, default=0.0, help="log-normal sigma of the model's L / plant L")
-    s.add_argument("--mismatch-C", type=float, default=0.0, help="log-normal sigma of the model's C / plant C")
+    s.add_argument("--mismatch-L", type=si_value(lo=0.0, lo_open=False), default=0.0,
+                   help="with --monte-carlo: log-normal sigma of the model's L / plant L")
+    s.add_argument("--mismatch-C", type=si_value(lo=0.0, lo_open=False), default=0.0,
+                   help="with --monte-carlo: log-normal sigma of the model's C / plant C")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", type=Path, help="write the rows as JSON")
     s.add_argument("--json", action="store_true")

@@ -10,7 +10,7 @@ from pathlib import Path
 from ..errors import ConfigError
 from ..fileio import jsonable
 from .common import (UsageError, add_firmware_arg, add_pil_link_args, check_pil_link_args, int_in, print_json,
-                     si_arg)
+                     si_value)
 
 
 def _pct(v, digits: int = 3) -> str:
@@ -107,10 +107,6 @@ def cmd_sil(a) -> int:
     from ..verify.firmware import Firmware, resolve_controllers
     from ..verify.realism import Realism
     from ..verify.toolchain import MeasureError
-    fw_dir = Path(a.firmware)
-    if not (fw_dir / "manifest.json").is_file():
-        raise ConfigError(f"no generated firmware in {fw_dir}: run `make firmware` first")
-    read_manifest(fw_dir)                       # one-line error if it is stale or corrupt
     if a.t_end is not None and not (math.isfinite(a.t_end) and 0 < a.t_end <= 10.0):
         raise UsageError(f"--t-end must be in (0, 10] s, got {a.t_end:g}")
     if a.pil and a.target != "host":
@@ -118,6 +114,10 @@ def cmd_sil(a) -> int:
     check_pil_link_args(a)
     realism = Realism(adc_bits=a.adc_bits, adc_v_fs=a.adc_v_fs, adc_i_fs=a.adc_i_fs, delay=a.delay,
                           model_L=a.model_L, model_C=a.model_C)
+    fw_dir = Path(a.firmware)
+    if not (fw_dir / "manifest.json").is_file():
+        raise ConfigError(f"no generated firmware in {fw_dir}: run `make firmware` first")
+    read_manifest(fw_dir)                       # one-line error if it is stale or corrupt
     fw = Firmware(fw_dir, model_path=a.model)
     hardware = (fw.manifest.get("model") or {}).get("profile") == "hardware"
     if a.cases is not None and a.loads is not None:
@@ -203,18 +203,20 @@ def register(sub) -> None:
                         "RL at pf 0.9, a diode bridge) at the rated reference")
     p.add_argument("--controllers", help="comma-separated controller names, prefix optional "
                                          "(e.g. mpc_f32,ann_q16); default: all in the manifest")
-    p.add_argument("--t-end", type=si_arg, help="simulated time per run [s] (default: 0.07 s + the THD windows)")
+    p.add_argument("--t-end", type=si_value("s"),
+                   help="simulated time per run [s] (default: 0.07 s + the THD windows)")
     p.add_argument("--apply", choices=("c", "python"), default="c",
                    help="whose decision drives the plant in the lockstep (default c)")
     g = p.add_argument_group("realism (all off by default)")
     g.add_argument("--adc-bits", type=int_in(4, 24), help="quantise the measured phase currents/voltages with an ADC of "
                                                 "this many bits (the F28335 has 12)")
-    g.add_argument("--adc-v-fs", type=si_arg, help="ADC voltage full scale +-V (default Vdc)")
-    g.add_argument("--adc-i-fs", type=si_arg, help="ADC current full scale +-A (default 4 Vdc sqrt(C/L))")
+    g.add_argument("--adc-v-fs", type=si_value("V"), help="ADC voltage full scale +-V (default Vdc)")
+    g.add_argument("--adc-i-fs", type=si_value("A"), help="ADC current full scale +-A (default 4 Vdc sqrt(C/L))")
     g.add_argument("--delay", action="store_true", help="one-sample computation delay: decisions applied at k+1")
-    g.add_argument("--model-L", dest="model_L", type=si_arg,
+    g.add_argument("--model-L", dest="model_L", type=si_value("H"),
                    help="the MPC controllers' model believes this filter L [H] (the plant keeps the case's)")
-    g.add_argument("--model-C", dest="model_C", type=si_arg, help="the MPC controllers' model believes this C [F]")
+    g.add_argument("--model-C", dest="model_C", type=si_value("F"),
+                   help="the MPC controllers' model believes this C [F]")
     p.add_argument("--thd-windows", type=int_in(1, 500), metavar="N",
                    help="THD compared = mean of N consecutive 2-cycle windows from 0.07 s (default 20, i.e. "
                         "runs of 0.87 s at 50 Hz; with --t-end: as many as fit). FS-MPC's loop is chaotic, a "

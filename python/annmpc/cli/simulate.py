@@ -17,7 +17,7 @@ from .common import (
     mpc_options_from_args,
     plant_from_args,
     print_json,
-    si_arg,
+    si_value,
 )
 
 
@@ -150,8 +150,9 @@ def register(sub) -> None:
     add_mpc_args(s)
     s.add_argument("--computation-delay", action="store_true",
                    help="apply each decision one period late, as a DSP does (pair with --delay-comp)")
-    s.add_argument("--t-end", type=si_arg, help="simulated time [s] (default 0.14)")
-    s.add_argument("--thd-start", type=si_arg, default=0.07, help="start of the 2-cycle THD window [s] (default 0.07)")
+    s.add_argument("--t-end", type=si_value("s"), help="simulated time [s] (default 0.14)")
+    s.add_argument("--thd-start", type=si_value("s"), default=0.07,
+                   help="start of the 2-cycle THD window [s] (default 0.07)")
     s.add_argument("--n-sub", type=int_in(1, 1000), help="plant substeps per Ts (default 10 linear, 20 rectifier)")
     s.add_argument("--json", action="store_true", help="print the results as JSON")
     s.add_argument("--plot", metavar="FILE.png", help="write a waveform figure (like the paper's Fig. 7)")

@@ -114,9 +114,8 @@ def _input_range(c: dict, model: ANNModel, params: SystemParams, opts: FirmwareO
     if c["kind"] == "ann":
         r = c["in_range"] if "in_range" in c else ann_gen.input_ranges(model, opts.margin).tolist()
         return [float(v) for v in r[:8]]
-    dv, di = mpc_gen.default_ranges(params)
-    v = float(c.get("v_range") or opts.v_range or dv)
-    i = float(c.get("i_range") or opts.i_range or di)
+    v, i = (c["v_range"], c["i_range"]) if "v_range" in c else mpc_gen.declared_ranges(params, opts.v_range,
+                                                                                         opts.i_range)
     return [i, i, v, v, i, i, v, v]
 
 

@@ -32,6 +32,21 @@ def default_ranges(p: SystemParams) -> tuple:
     return float(p.Vdc), float(4.0 * p.Vdc * math.sqrt(p.C / p.L))
 
 
+def declared_ranges(p: SystemParams, v_range=None, i_range=None) -> tuple:
+    """The fixed-point MPC's declared (|v|, |i|) ranges: the given ones (None: default_ranges),
+    each finite, > 0 and within the Q16 inputs; a ValueError otherwise."""
+    out = []
+    for what, unit, given, default in zip(("|v|", "|i|"), ("V", "A"), (v_range, i_range), default_ranges(p)):
+        r = float(default if given is None else given)
+        if not (math.isfinite(r) and r > 0):
+            raise ValueError(f"the declared {what} range must be finite and > 0, got {r:g} {unit}")
+        if 2 * r * 2 ** INPUT_Q >= 2 ** 31:
+            raise ValueError(f"the declared {what} range {r:g} {unit} is too large for Q16 inputs "
+                             f"(|x| must stay below {2 ** (30 - INPUT_Q)})")
+        out.append(r)
+    return tuple(out)
+
+
 def _vec_parts(m: MPCModel):
     return [v.real for v in m.vectors], [v.imag for v in m.vectors]
 
@@ -143,11 +158,7 @@ class _Term:
 def fixed_context(p: SystemParams, opts: MPCOptions, prefix: str, *, v_range=None, i_range=None,
                   model_L=None, model_C=None) -> dict:
     m = MPCModel.from_params(p, L=model_L, C=model_C)
-    vr0, ir0 = default_ranges(p)
-    VR = float(v_range or vr0)
-    IR = float(i_range or ir0)
-    if 2 * VR * 2 ** INPUT_Q >= 2 ** 31 or 2 * IR * 2 ** INPUT_Q >= 2 ** 31:
-        raise ValueError("declared input range too large for Q16 inputs (|x| must stay below 16384)")
+    VR, IR = declared_ranges(p, v_range, i_range)
     VM = 2.0 / 3.0 * p.Vdc                        # longest inverter vector
     q = INPUT_Q
     B = {}                                        # interval bounds of every quantity

@@ -18,8 +18,8 @@ from typing import Optional
 
 from ..errors import ConfigError
 from ..fileio import read_input
-from .loads import Load, OpenCircuit, Rectifier, Resistive, load_from_dict, load_to_dict
-from .params import SystemParams
+from .loads import Load, OpenCircuit, Rectifier, Resistive, load_from_dict, load_to_dict, load_type
+from .params import RANGES, SystemParams
 from .units import parse_si
 
 
@@ -199,11 +199,13 @@ def condition_to_dict(c: Condition) -> dict:
     return d
 
 
-def _number(v, what: str) -> float:
+def _number(v, what: str, unit: str) -> float:
+    """A number of the file: a TOML/JSON number, or a string as on the command line ('25u', '25us')
+    with ``unit`` the only unit it may carry."""
     if isinstance(v, bool):
         raise ConfigError(f"{what} must be a number, got {v!r}")
     if isinstance(v, str):
-        return parse_si(v)
+        return parse_si(v, unit, what)
     if isinstance(v, (int, float)):
         return float(v)
     raise ConfigError(f"{what} must be a number, got {v!r}")
@@ -236,10 +238,10 @@ def condition_from_dict(d, where: str = "condition") -> Condition:
     kw = {}
     try:
         for k, v in params.items():
-            kw[k] = v if k == "rotation" else _number(v, f"params.{k}")
+            kw[k] = v if k == "rotation" else _number(v, f"params.{k}", RANGES[k][3])
         p = SystemParams(**kw)
         load = _load(d["load"], "load")
-        t_end = _number(d["t_end"], "t_end")
+        t_end = _number(d["t_end"], "t_end", "s")
         raw_steps = d.get("steps", [])
         if not isinstance(raw_steps, list):
             raise ConfigError("'steps' must be a list of {t, load}")
@@ -247,7 +249,7 @@ def condition_from_dict(d, where: str = "condition") -> Condition:
         for i, st in enumerate(raw_steps, start=1):
             if not isinstance(st, dict) or set(st) != {"t", "load"}:
                 raise ConfigError(f"step {i} must be a table/object with exactly 't' and 'load'")
-            steps.append((_number(st["t"], f"step {i} t"), _load(st["load"], f"step {i} load")))
+            steps.append((_number(st["t"], f"step {i} t", "s"), _load(st["load"], f"step {i} load")))
     except ConfigError as e:
         raise ConfigError(f"{where}: {e}") from None
     if not (math.isfinite(t_end) and 0 < t_end <= T_END_MAX):
@@ -263,7 +265,9 @@ def condition_from_dict(d, where: str = "condition") -> Condition:
 def _load(load_d, what: str):
     if not isinstance(load_d, dict):
         raise ConfigError(f"'{what}' must be a table/object with a 'kind', got {load_d!r}")
-    return load_from_dict({k: (v if k == "kind" else _number(v, f"{what}.{k}")) for k, v in load_d.items()})
+    units = {k: r[3] for k, r in load_type(load_d.get("kind")).RANGES.items()}
+    # a field the kind does not have is left as it is: load_from_dict names it with the accepted ones
+    return load_from_dict({k: (_number(v, f"{what}.{k}", units[k]) if k in units else v) for k, v in load_d.items()})
 
 
 def parse_conditions(obj, where: str = "conditions") -> list:

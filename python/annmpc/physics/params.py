@@ -16,6 +16,18 @@ ROTATIONS = ("positive", "paper")
 ``paper``: the published data's vref_alpha = Vref*sin(w t), vref_beta = Vref*cos(w t), which is a
 negative-sequence rotation with phase-a reference Vref*sin(w t)."""
 
+# The accepted range of every numeric field: name -> (lo, hi, lo_open, unit); the unit is also the
+# one a typed value may carry ('25us', see units.parse_si).
+RANGES = {
+    "Vdc": (0.0, 1e5, True, "V"),
+    "L": (1e-6, 1.0, False, "H"),
+    "C": (1e-8, 0.1, False, "F"),
+    "Ts": (1e-6, 1e-3, False, "s"),
+    "Vref": (0.0, 1e5, True, "V"),          # > 0: a zero reference has no fundamental to regulate or measure
+    "f": (0.0, 1e4, True, "Hz"),
+    "R_f": (0.0, 1e3, False, "ohm"),
+}
+
 
 @dataclass(frozen=True)
 class SystemParams:
@@ -24,7 +36,7 @@ class SystemParams:
     Ranges accepted are wide but physical; they catch unit slips (e.g. L given in mH as 2 instead
     of 2e-3, Ts in us as 25) rather than limit research use: Ts 1 us .. 1 ms (a DSP control
     period), L 1 uH .. 1 H, C 10 nF .. 100 mF (filter components of inverters from watts to
-    megawatts), Vdc up to 100 kV.
+    megawatts), Vdc and Vref up to 100 kV (see RANGES).
     """
     Vdc: float = 500.0          # DC-link voltage [V]
     L: float = 2e-3             # filter inductance [H]
@@ -36,13 +48,8 @@ class SystemParams:
     R_f: float = 0.0            # filter inductor series resistance [ohm] (0 = ideal, as in the paper)
 
     def __post_init__(self) -> None:
-        check_range("Vdc", self.Vdc, 0.0, 1e5, unit="V")
-        check_range("L", self.L, 1e-6, 1.0, lo_open=False, unit="H")
-        check_range("C", self.C, 1e-8, 0.1, lo_open=False, unit="F")
-        check_range("Ts", self.Ts, 1e-6, 1e-3, lo_open=False, unit="s")
-        check_range("Vref", self.Vref, 0.0, 1e5, lo_open=False, unit="V")
-        check_range("f", self.f, 0.0, 1e4, unit="Hz")
-        check_range("R_f", self.R_f, 0.0, 1e3, lo_open=False, unit="ohm")
+        for name, (lo, hi, lo_open, unit) in RANGES.items():
+            check_range(name, getattr(self, name), lo, hi, lo_open=lo_open, unit=unit)
         if self.rotation not in ROTATIONS:
             raise ConfigError(f"rotation must be one of {', '.join(ROTATIONS)}, got {self.rotation!r}")
         if self.Ts * self.f > 0.05:

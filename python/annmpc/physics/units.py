@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import re
+import unicodedata
 
 from ..errors import ConfigError
 
@@ -30,23 +31,38 @@ def _show(v: float, unit: str) -> str:
     return fmt_si(v, unit) if unit else f"{v:g}"
 
 
-_SI = {"p": 1e-12, "n": 1e-9, "u": 1e-6, "µ": 1e-6, "m": 1e-3, "": 1.0, "k": 1e3, "M": 1e6, "G": 1e9}
-_SI_RE = re.compile(r"^\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?(?:nan|inf))\s*([pnuµmkMG]?)\s*([A-Za-zΩ]*)\s*$",
-                    re.IGNORECASE)
+# (the text is NFKC-normalised first: the micro sign is read as Greek mu, the ohm sign as omega)
+_SI = {"p": 1e-12, "n": 1e-9, "u": 1e-6, "\u03bc": 1e-6, "m": 1e-3, "": 1.0, "k": 1e3, "M": 1e6,
+       "meg": 1e6, "Meg": 1e6, "MEG": 1e6, "G": 1e9}
+SI_PREFIXES = "p, n, u, m, k, M or meg, G"
+# How a unit may be written after the number and its prefix (any other unit: its symbol alone).
+_UNIT_SPELLINGS = {"ohm": ("ohm", "Ohm", "\u03a9"), "V^2": ("V^2", "V2")}
+_NUMBER_RE = re.compile(r"\s*([-+]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|nan|inf))", re.IGNORECASE)
 
 
-def parse_si(text: str) -> float:
-    """Parse '25u', '2.5m', '3k', '1e-3', '40uF', '10M' (M = mega, m = milli) into a float."""
-    m = _SI_RE.match(str(text))
-    if not m:
-        raise ConfigError(f"cannot read {text!r} as a number (examples: 25u, 2.5m, 3k, 1e-3)")
-    num, prefix, _unit = m.groups()
-    if num.lower().lstrip("+-") in ("nan", "inf"):
-        return float(num)
-    # 'm' and 'M' are case sensitive; the regex is case-insensitive only for nan/inf and exponents.
-    if prefix and prefix not in _SI:
-        raise ConfigError(f"unknown SI prefix {prefix!r} in {text!r}")
-    return float(num) * _SI[prefix]
+def parse_si(text, unit: str = "", what: str = "") -> float:
+    """A number as users type it: '25u', '2.5m', '3k', '1e-3', '10M' or '10meg' (mega, as SPICE's
+    meg; m is milli), optionally followed by ``unit``, the quantity's own symbol: '25us' for a
+    time (unit 's'), '40uF' for a capacitance, '10kohm' or '10k\u03a9' for a resistance. Anything
+    else (another unit, stray letters) is a one-line ConfigError naming ``what`` and the form."""
+    s = unicodedata.normalize("NFKC", str(text))
+    m = _NUMBER_RE.match(s)
+    if m:
+        num, rest = m.group(1), s[m.end():].strip()
+        if num.lower().lstrip("+-") in ("nan", "inf"):
+            if not rest:
+                return float(num)
+        else:
+            for spelling in _UNIT_SPELLINGS.get(unit, (unit,)) if unit else ():
+                prefix = rest[:-len(spelling)].rstrip()
+                if rest.endswith(spelling) and prefix in _SI:
+                    return float(num) * _SI[prefix]
+            if rest in _SI:
+                return float(num) * _SI[rest]
+    spelled = "/".join(_UNIT_SPELLINGS.get(unit, (unit,)))
+    raise ConfigError(f"{what + ': ' if what else ''}cannot read {text!r}: expected a number, an optional SI prefix "
+                      f"({SI_PREFIXES}) and " + (f"optionally the unit {spelled}" if unit else "no unit")
+                      + f" (e.g. 25u, 2.5m, 3k, 1e-3{f' or 25u{unit}' if unit else ''})")
 
 
 def fmt_si(value: float, unit: str = "") -> str:

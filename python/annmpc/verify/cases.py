@@ -49,20 +49,14 @@ def parse_loads(text: str, params: SystemParams, t_end: float = 0.14) -> list:
     out = []
     for item in items:
         key, _, val = item.partition("=")
-        key = key.strip().lower()
+        cls = {"open": OpenCircuit, "r": Resistive, "rl": RL, "rectifier": Rectifier,
+               "rect": Rectifier}.get(key.strip().lower())
         vals = [v for v in val.split(",") if v.strip()]
+        names = list(cls.RANGES)[:2] if cls else []         # the values LOAD_SYNTAX gives each kind
         try:
-            nums = [parse_si(v) for v in vals]
-            if key == "open" and not vals:
-                load = OpenCircuit()
-            elif key == "r" and len(nums) == 1:
-                load = Resistive(nums[0])
-            elif key == "rl" and len(nums) == 2:
-                load = RL(nums[0], nums[1])
-            elif key in ("rectifier", "rect") and len(nums) == 2:
-                load = Rectifier(nums[0], nums[1])
-            else:
+            if cls is None or len(vals) != len(names):
                 raise ConfigError(f"expected one of {LOAD_SYNTAX}")
+            load = cls(*(parse_si(v, cls.RANGES[n][3], n) for v, n in zip(vals, names)))
         except ConfigError as e:
             raise ConfigError(f"--loads item {item!r}: {e}") from None
         out.append(Condition(item, params, load, t_end))
