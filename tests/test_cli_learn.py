@@ -106,7 +106,7 @@ def test_dataset_usage_errors(tmp_path, capsys, args, message):
     (("--hidden", "5,5"), "repeated"),
     (("--lr", "0.1"), "--lr applies"),
     (("--out", "model.txt"), "must end in .json"),
-    (("--plot", "curves.pdf"), "must end in .png"),
+    (("--plot", "curves.txt"), "must end in .png, .pdf"),
     (("--only", "60"), "apply to --paper-dataset"),
     (("--optimizer", "sgd"), "invalid choice"),
     (("--epochs", "-3"), "epochs"),

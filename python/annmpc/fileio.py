@@ -1,14 +1,128 @@
-"""File I/O. Output is atomic: write to a temporary file beside the target, then rename over it,
-so a crash or an error half-way leaves the previous file (or none) in place, never a torn one.
+"""File I/O. Output is atomic: write to a temporary file (or folder) beside the target, then rename
+it over the target, so a crash or an error half-way leaves the previous file (or none) in place,
+never a torn one. Every output path is checked before the work that fills it starts
+(:func:`check_out_file`, :func:`check_out_dir`, :func:`check_plot`, :func:`check_generated_dir`),
+and the writers check again as the last line of defence: a path that cannot be written is a
+one-line :class:`ConfigError` (exit status 2), never a traceback.
 A user's input file is read whole, once, with a one-line error if it cannot be.
 """
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import math
 import os
+import shutil
 from pathlib import Path
+
+from .errors import ConfigError
+
+MANIFEST_SCHEMA = "annmpc.manifest/1"           # what a generated folder's manifest.json says it is
+# The formats matplotlib (Agg) writes, picked by the file name's extension.
+PLOT_FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff")
+
+
+# ---------------------------------------------------------------- output paths, checked before the work
+def _name(path, flag: str) -> str:
+    return f"{flag} {path}" if flag else str(path)
+
+
+def _creatable(folder: Path, name: str) -> None:
+    """``folder`` is a directory or can be made: its nearest existing ancestor is a directory."""
+    q = Path(folder)
+    while not os.path.lexists(q) and q != q.parent:
+        q = q.parent
+    if os.path.lexists(q) and not q.is_dir():
+        raise ConfigError(f"{name}: {q} is a file, not a folder")
+
+
+def check_out_file(path, flag: str = "", *, suffix: str | None = None) -> Path:
+    """The path of a file to write, checked before the work that fills it starts: not a directory,
+    its folder exists or can be made, and (with ``suffix``) its name ends in ``suffix``. ``flag``
+    (``--out``) names the option in the one-line :class:`ConfigError`."""
+    p = Path(path)
+    name = _name(path, flag)
+    if suffix is not None and p.suffix.lower() != suffix:
+        raise ConfigError(f"{name}: the file name must end in {suffix}")
+    if p.is_dir():
+        raise ConfigError(f"{name} is a directory")
+    _creatable(p.parent, name)
+    return p
+
+
+def check_out_dir(path, flag: str = "") -> Path:
+    """The path of a folder to write files into: an existing folder, or one that can be made."""
+    p = Path(path)
+    name = _name(path, flag)
+    if os.path.lexists(p) and not p.is_dir():
+        raise ConfigError(f"{name} is a file, not a folder")
+    _creatable(p, name)
+    return p
+
+
+def check_plot(path, flag: str = "--plot") -> Path:
+    """The path of a figure: a file path (:func:`check_out_file`) whose extension names a format
+    matplotlib writes (:data:`PLOT_FORMATS`)."""
+    p = check_out_file(path, flag)
+    if p.suffix.lower().lstrip(".") not in PLOT_FORMATS:
+        raise ConfigError(f"{_name(path, flag)}: a figure's file name must end in "
+                          f"{', '.join('.' + f for f in PLOT_FORMATS)} (the extension picks the format)")
+    return p
+
+
+def check_generated_dir(path, flag: str = "") -> Path:
+    """The path of a folder that annmpc writes as a whole (:func:`atomic_dir` replaces it), checked
+    before the work: it does not exist, is an empty folder, or is a folder annmpc generated and
+    nobody changed since. That is: its ``manifest.json`` is an annmpc manifest (schema
+    :data:`MANIFEST_SCHEMA`, generator "annmpc"), and every other entry is a file the manifest
+    lists, with the sha256 it lists. Anything else is refused, because replacing the folder would
+    delete it: a file; a folder without an annmpc manifest (the user's files); a generated folder
+    holding files annmpc did not write or generated files edited since (a board header adapted by
+    hand). Move them away or choose another folder."""
+    p = Path(path)
+    name = _name(path, flag)
+    if not os.path.lexists(p):
+        _creatable(p.parent, name)
+        return p
+    if not p.is_dir():
+        raise ConfigError(f"{name} is a file, not a folder: annmpc writes a whole folder there")
+    entries = sorted(e.name for e in p.iterdir())
+    if not entries:
+        return p
+    refuse = f"{name} is not empty and"
+    try:
+        m = json.loads((p / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        m = None
+    if not (isinstance(m, dict) and m.get("schema") == MANIFEST_SCHEMA and m.get("generator") == "annmpc"
+            and isinstance(m.get("files"), dict)):
+        raise ConfigError(f"{refuse} not a folder annmpc generated (no annmpc manifest.json): replacing it "
+                          f"would delete its contents; choose a new or empty folder")
+    files = m["files"]
+    foreign = [e for e in entries if e != "manifest.json" and e not in files]
+    if foreign:
+        more = f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
+        one = len(foreign) == 1
+        raise ConfigError(f"{refuse} holds {len(foreign)} entr{'y' if one else 'ies'} annmpc did not write "
+                          f"({', '.join(foreign[:3])}{more}): regenerating would delete {'it' if one else 'them'}; "
+                          f"move {'it' if one else 'them'} away or choose another folder")
+    for e in entries:
+        f = p / e
+        if e in files and (not f.is_file() or hashlib.sha256(f.read_bytes()).hexdigest() != files[e]):
+            raise ConfigError(f"{refuse} its {e} was changed after annmpc wrote it (the sha256 in manifest.json "
+                              f"differs): regenerating would lose the change; move it away or choose another folder")
+    return p
+
+
+def _umask() -> int:
+    m = os.umask(0)
+    os.umask(m)
+    return m
+
+
+def _cannot(path, e: OSError) -> ConfigError:
+    return ConfigError(f"cannot write {path}: {e.strerror or e}")
 
 
 @contextlib.contextmanager
@@ -16,20 +130,70 @@ def atomic_path(path, suffix: str | None = None):
     """Yield a temporary path in the target's folder; on success rename it onto ``path``.
 
     ``suffix`` defaults to the target's own (matplotlib and numpy pick formats by extension).
+    A path that cannot be written (a directory, a file where its folder should be, no space) is a
+    one-line :class:`ConfigError`; the commands check their outputs before the work
+    (:func:`check_out_file`), this is the last line of defence.
     """
     import tempfile  # here, not at import: every command's start-up would pay for it
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix if suffix is None else suffix,
-                               dir=path.parent)
+    check_out_file(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix if suffix is None else suffix,
+                                   dir=path.parent)
+    except OSError as e:
+        raise _cannot(path, e) from None
     os.close(fd)
     os.chmod(tmp, 0o666 & ~_umask())        # mkstemp makes 0600; follow the umask like open() does
     try:
         yield Path(tmp)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(e, OSError):
+            raise _cannot(path, e) from None
+        raise
+
+
+@contextlib.contextmanager
+def atomic_dir(target):
+    """Yield a fresh temporary folder beside ``target``; on success it replaces ``target``.
+
+    ``target`` must pass :func:`check_generated_dir` (checked here, and again just before the
+    swap): a folder annmpc did not write, or one with files added or edited, is never replaced.
+    The new folder gets the mode a plain mkdir gives (0o777 & ~umask; mkdtemp makes 0700). On any
+    error the temporary folder is removed and ``target`` is left as it was.
+    """
+    import tempfile
+    target = Path(target)
+    check_generated_dir(target)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.new-", dir=target.parent))
+    except OSError as e:
+        raise _cannot(target, e) from None
+    try:
+        yield tmp
+        os.chmod(tmp, 0o777 & ~_umask())
+        check_generated_dir(target)             # nothing was added to it while the folder was made
+        old = None
+        if target.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
+            os.rmdir(old)
+            os.replace(target, old)
+        try:
+            os.replace(tmp, target)
+        except OSError:
+            if old is not None:
+                os.replace(old, target)         # put the previous folder back
+            raise
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(e, OSError):
+            raise _cannot(target, e) from None
         raise
 
 
@@ -47,16 +211,9 @@ def jsonable(o):
     return o
 
 
-def _umask() -> int:
-    m = os.umask(0)
-    os.umask(m)
-    return m
-
-
 def read_input(path, what: str = "") -> bytes:
     """The bytes of a user's input file; a :class:`ConfigError` "cannot read <what> <path>: <why>"
     if it cannot be read."""
-    from .errors import ConfigError
     try:
         return Path(path).read_bytes()
     except OSError as e:
@@ -84,7 +241,6 @@ DEFAULT_CACHE_MB = 1000.0        # ANNMPC_CACHE_MB overrides; 0 keeps everything
 def cache_limit_bytes() -> float:
     """The cache folder's size limit (bytes) from ANNMPC_CACHE_MB (default 1000 MB; 0: no limit).
     A value that is not a number >= 0 is an error, not a silent default."""
-    from .errors import ConfigError
     raw = os.environ.get("ANNMPC_CACHE_MB", "").strip()
     if not raw:
         return DEFAULT_CACHE_MB * 1e6
@@ -129,3 +285,4 @@ def prune_cache(cache, limit_bytes: float | None = None, keep=()) -> list:
                 deleted.append(p)
                 total -= size
     return deleted
+

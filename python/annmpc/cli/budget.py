@@ -9,6 +9,7 @@ from ..fileio import jsonable
 from .common import DEFAULT_FIRMWARE, UsageError, add_firmware_arg
 
 DEFAULT_OUT = Path("build") / "budget"
+OUTPUT_FILES = ("budget.json", "report.md", "budget.png")
 
 
 def register(sub) -> None:
@@ -33,17 +34,19 @@ def register(sub) -> None:
 
 
 def cmd_budget(a) -> int:
-    from ..fileio import write_json, write_text
+    from ..fileio import check_out_dir, check_out_file, write_json, write_text
     from ..report import budget
     from ..report import measured as meas
     from ..report.budget_report import chart, check_mark, label, render_markdown
+    out = check_out_dir(a.out, "--out")
+    for name in OUTPUT_FILES:
+        check_out_file(out / name)
     if not (Path(a.firmware) / "manifest.json").is_file():
         raise UsageError(f"no manifest.json in {a.firmware} (run `make firmware` first, or pass --firmware DIR)")
     measured = meas.load_measured(a.measured) if a.measured else None        # a bad file fails before the work
     data = jsonable(budget.collect(a.firmware, target=a.target, measure=a.measure, m4=a.m4))
     if measured is not None:
         meas.merge_measured(data, measured, str(a.measured), data["manifest"]["firmware_sha256"])
-    out = Path(a.out)
     write_json(out / "budget.json", data)
     write_text(out / "report.md", render_markdown(data) + meas.measured_markdown(data))
     chart(data, out / "budget.png")

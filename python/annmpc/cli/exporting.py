@@ -10,7 +10,8 @@ from .common import UsageError, comma_list, print_json
 def cmd_export(a) -> int:
     from ..codegen import onnx_export as ox
     from ..control.ann import load_model_file
-    from ..fileio import write_bytes
+    from ..fileio import check_out_file, write_bytes
+    check_out_file(a.onnx, "--onnx")
     outputs = tuple(comma_list(a.outputs))
     mpath = Path(a.model)
     if not mpath.is_file():

@@ -34,7 +34,9 @@ def cmd_firmware(a) -> int:
     from ..codegen.firmware import FirmwareOptions
     from ..control.ann import check_use, load_model_file
     from ..control.mpc import MPCOptions
+    from ..fileio import check_generated_dir
     from ..verify.golden import generate_firmware
+    check_generated_dir(a.out, "--out")           # never replace a folder of the user's, before any work
     params, _load, _case, _t = plant_from_args(a)
     if a.profile == "paper" and (a.rated_R is not None or a.dagger_rounds is not None or a.features is not None):
         raise UsageError("--rated-R, --dagger-rounds and --features apply to --profile hardware")
@@ -123,7 +125,9 @@ def register(sub) -> None:
     p.add_argument("--features", choices=("expert", "full"),
                    help="hardware profile: network inputs, expert (default: what the expert's decision depends "
                         "on, 13 inputs) or full (the 8 measurements, the previous 8, the applied vector: 19)")
-    p.add_argument("--out", type=Path, default=DEFAULT_FIRMWARE, help=f"output folder (default {DEFAULT_FIRMWARE})")
+    p.add_argument("--out", type=Path, default=DEFAULT_FIRMWARE,
+                   help=f"output folder (default {DEFAULT_FIRMWARE}), replaced as a whole: it must be new, empty or "
+                        f"one annmpc generated, with no file added or edited since")
     p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"dataset/model cache (default {DEFAULT_CACHE})")
     p.add_argument("--hidden", type=int_in(1, 1024),
                    help="hidden units of the network trained here (default 15 paper; hardware 8 / 11 / 24 at "

@@ -10,6 +10,8 @@ from .common import UsageError, print_json
 def cmd_import(a) -> int:
     from ..control import matlab
     from ..control.genfunction import read_genfunction
+    from ..fileio import check_out_file
+    check_out_file(a.out, "--out")
     src = Path(a.matlab or a.mat)
     if not src.is_file():
         raise UsageError(f"{src}: file not found")

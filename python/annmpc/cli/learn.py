@@ -4,7 +4,6 @@ from __future__ import annotations
 import math
 import sys
 import time
-from pathlib import Path
 
 from .common import UsageError, comma_list, int_in, print_json, si_arg
 
@@ -13,28 +12,13 @@ def _progress_enabled(a) -> bool:
     return not a.json and sys.stderr.isatty()
 
 
-def _check_out(path: str, suffix: str, flag: str) -> Path:
-    p = Path(path)
-    if p.suffix.lower() != suffix:
-        raise UsageError(f"{flag} {path}: the file name must end in {suffix}")
-    if p.exists() and p.is_dir():
-        raise UsageError(f"{flag} {path} is a directory")
-    return p
-
-
-def _guard_write(fn, path):
-    try:
-        fn()
-    except OSError as e:
-        raise UsageError(f"cannot write {path}: {e.strerror or e}") from None
-
-
 # ---------------------------------------------------------------------------- dataset
 def cmd_dataset(a) -> int:
-    from ..fileio import write_json
+    from ..fileio import check_out_file, write_json
     from ..learn import dataset as dsm
     from ..physics.conditions import load_conditions_file, training_conditions
-    out = _check_out(a.out, ".npz", "--out")
+    out = check_out_file(a.out, "--out", suffix=".npz")
+    summary_path = check_out_file(out.with_suffix(".json"), "the summary")
     if a.paper_dataset and a.conditions:
         raise UsageError("--paper-dataset and --conditions exclude each other")
     if a.paper_dataset and a.delay_comp:
@@ -50,9 +34,8 @@ def cmd_dataset(a) -> int:
                                workers=a.workers, progress=_progress_enabled(a))
     wall = time.perf_counter() - t0
     summary = {**ds.summary(), "path": str(out), "wall_s": wall}
-    summary_path = out.with_suffix(".json")
-    _guard_write(lambda: ds.save(out), out)
-    _guard_write(lambda: write_json(summary_path, summary), summary_path)
+    ds.save(out)
+    write_json(summary_path, summary)
     if a.json:
         print_json({**summary, "summary_path": str(summary_path)})
     else:
@@ -79,10 +62,11 @@ def _hidden_list(text: str) -> list:
 
 
 def cmd_train(a) -> int:
+    from ..fileio import check_out_file, check_plot
     from ..learn.train import TrainConfig, grid_search
     from ..report.plots import plot_history
-    out = _check_out(a.out, ".json", "--out")
-    plot = _check_out(a.plot, ".png", "--plot") if a.plot else None
+    out = check_out_file(a.out, "--out", suffix=".json")
+    plot = check_plot(a.plot) if a.plot else None
     hiddens = _hidden_list(a.hidden)
     if a.dataset and (a.only or a.delay_features):
         raise UsageError("--only and --delay-features apply to --paper-dataset; a --dataset file is used as it is")
@@ -106,12 +90,12 @@ def cmd_train(a) -> int:
     best, rows = grid_search(ds, hiddens, cfg, progress=_progress_enabled(a))
     wall = time.perf_counter() - t0
     best.model.meta["dataset"]["path"] = source
-    _guard_write(lambda: best.model.save(out), out)
+    best.model.save(out)
     if plot:
         m = best.metrics
         title = (f"{a.optimizer.upper()} {best.model.inputs}-{best.model.hidden}-7 on {ds.source} data; test acc "
                  f"{m['test_accuracy']:.4f}; {m['stop_reason']} at epoch {m['epochs_run']}")
-        _guard_write(lambda: plot_history(best, plot, title), plot)
+        plot_history(best, plot, title)
     metrics = {k: v for k, v in best.metrics.items()}
     report = {"model": str(out), **metrics, "rotation": best.model.rotation, "inputs": best.model.inputs,
               "optimizer": cfg.optimizer_settings(), "seed": cfg.seed, "threads": cfg.threads,
@@ -205,6 +189,7 @@ def register(sub) -> None:
     n.add_argument("--threads", type=int_in(1, 256), default=1, help="torch threads (default 1; results are reproducible for "
                                                          "a given seed and thread count)")
     t.add_argument("--out", default="model.json", metavar="FILE.json", help="output model (default model.json)")
-    t.add_argument("--plot", metavar="FILE.png", help="draw the training curves")
+    t.add_argument("--plot", metavar="FILE.png", help="draw the training curves (.png, .pdf, .svg, ...: the "
+                                                     "extension picks the format)")
     t.add_argument("--json", action="store_true", help="print the metrics as JSON (no progress bar)")
     t.set_defaults(func=cmd_train)

@@ -21,7 +21,7 @@ def _add_engine_args(p) -> None:
 def cmd_reproduce(a) -> int:
     from ..learn.pipeline import ensure_model
     from ..physics.conditions import parse_case_list
-    from ..report.reproduce import ALL_CONTROLLERS, run_reproduce
+    from ..report.reproduce import ALL_CONTROLLERS, check_outputs, run_reproduce
     cases = parse_case_list(a.cases)
     if any(not c.startswith("S") for c in cases):
         raise UsageError("--cases takes Table III cases S1..S50")
@@ -34,6 +34,7 @@ def cmd_reproduce(a) -> int:
     if not 0.11 <= a.t_end <= 10:
         raise UsageError("--t-end must be in [0.11, 10] s (the THD window ends at 0.11 s)")
     waveforms = parse_case_list(a.figures) if a.figures else []
+    check_outputs(Path(a.out), cases, controllers, waveforms)
     quiet = a.json
     models = {}
     cache = Path(a.cache)
@@ -72,9 +73,11 @@ def _paper_model(cache: Path, directory, quiet: bool):
 def cmd_sweep(a) -> int:
     import numpy as np
 
-    from ..fileio import write_json
+    from ..fileio import check_out_file, write_json
     from ..physics.conditions import load_conditions_file
     from ..report.sweep import run_tasks
+    if a.out:
+        check_out_file(a.out, "--out")
     conds = load_conditions_file(a.conditions)
     if a.controller == "ann" and not a.model:
         raise UsageError("--controller ann needs --model model.json")

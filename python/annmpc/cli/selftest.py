@@ -43,10 +43,12 @@ def _print(rep: dict, out=sys.stdout) -> None:
 
 
 def cmd_selftest(a) -> int:
-    from ..fileio import jsonable, write_json
+    from ..fileio import check_out_file, jsonable, write_json
     from ..verify import selftest
     from ..verify.toolchain import MeasureError
     targets = _targets(a.targets)
+    if a.out:
+        check_out_file(a.out, "--out")
     check_pil_link_args(a)
     if "pil" in targets and not a.port:
         raise UsageError("--targets pil needs --port PORT")

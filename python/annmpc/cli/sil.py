@@ -108,6 +108,9 @@ def cmd_sil(a) -> int:
     from ..verify.realism import Realism
     from ..verify.toolchain import MeasureError
     fw_dir = Path(a.firmware)
+    if a.plot:
+        from ..fileio import check_plot
+        check_plot(a.plot)
     if not (fw_dir / "manifest.json").is_file():
         raise ConfigError(f"no generated firmware in {fw_dir}: run `make firmware` first")
     read_manifest(fw_dir)                       # one-line error if it is stale or corrupt
@@ -166,7 +169,7 @@ def cmd_sil(a) -> int:
         from ..report.plots import waveforms
         base = Path(a.plot)
         for (name, case), (sim_c, sim_py) in sims.items():
-            path = base if len(sims) == 1 else base.with_name(f"{base.stem}-{_short(name)}-{case}{base.suffix or '.png'}")
+            path = base if len(sims) == 1 else base.with_name(f"{base.stem}-{_short(name)}-{case}{base.suffix}")
             row = next(r for r in report["rows"] if r["controller"] == name and r["case"] == case)
             title = (f"SIL {_short(name)} | {case}: {row['load']} | THD C {row['thd_c']:.3f} %, "
                      f"Python {row['thd_python']:.3f} % ({row['thd_windows']} windows; dotted: Python v_ca)")

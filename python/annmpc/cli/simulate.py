@@ -22,7 +22,12 @@ from .common import (
 
 
 def cmd_simulate(a) -> int:
+    from ..fileio import check_out_file, check_plot
     from ..physics import simulate as sim
+    if a.save:
+        check_out_file(a.save, "--save")
+    if a.plot:
+        check_plot(a.plot)
     controller, default_rotation, ctrl_info = _make_controller(a)
     params, load, case, case_t_end = plant_from_args(a, default_rotation=default_rotation)
     if hasattr(controller, "model"):
@@ -154,7 +159,8 @@ def register(sub) -> None:
     s.add_argument("--thd-start", type=si_arg, default=0.07, help="start of the 2-cycle THD window [s] (default 0.07)")
     s.add_argument("--n-sub", type=int_in(1, 1000), help="plant substeps per Ts (default 10 linear, 20 rectifier)")
     s.add_argument("--json", action="store_true", help="print the results as JSON")
-    s.add_argument("--plot", metavar="FILE.png", help="write a waveform figure (like the paper's Fig. 7)")
+    s.add_argument("--plot", metavar="FILE.png", help="write a waveform figure (like the paper's Fig. 7; .png, .pdf, "
+                                                      ".svg, ...: the extension picks the format)")
     s.add_argument("--save", metavar="FILE.npz", help="write the waveforms")
     s.set_defaults(func=cmd_simulate)
 

@@ -15,12 +15,12 @@ from pathlib import Path
 from .. import __version__
 from ..control.ann import ANNModel
 from ..control.mpc import MPCOptions
+from ..fileio import MANIFEST_SCHEMA, atomic_dir
 from ..physics.params import SystemParams
 from ..physics.simulate import INPUT_NAMES
 from . import ann_gen, mpc_gen
-from .render import atomic_dir, environment, firmware_dir, render
+from .render import environment, firmware_dir, render
 
-MANIFEST_SCHEMA = "annmpc.manifest/1"
 SUPPORT_HEADERS = ("annmpc_types.h", "annmpc_fixed.h", "annmpc_dense.h")
 C28X_SOURCES = ("annmpc_c28x_dot_q32.asm",)          # hand-written C28x kernels (not built on the host)
 

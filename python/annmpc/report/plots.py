@@ -1,9 +1,9 @@
-"""Figures (matplotlib, Agg backend, written atomically)."""
+"""Figures (matplotlib, Agg backend, written atomically; the path's extension picks the format)."""
 from __future__ import annotations
 
 import numpy as np
 
-from ..fileio import atomic_path
+from ..fileio import atomic_path, check_plot
 
 
 def _plt():
@@ -16,6 +16,7 @@ def _plt():
 def waveforms(res, path, *, cycles: float = 2.0, title: str = "", overlay=None, overlay_label: str = "") -> None:
     """Like the paper's Fig. 7: three-phase vc against its reference, io and if over the last
     ``cycles`` fundamental cycles. ``overlay`` is a second SimResult drawn dashed (SIL)."""
+    check_plot(path, "")
     plt = _plt()
     p = res.params
     t0 = res.t_fine[-1] - cycles / p.f
@@ -52,6 +53,7 @@ def waveforms(res, path, *, cycles: float = 2.0, title: str = "", overlay=None, 
 def plot_history(result, path, title: str = "") -> None:
     """Training curves of a :class:`annmpc.learn.train.TrainResult`: cross-entropy and accuracy per
     epoch, train/val/test, best epoch marked."""
+    check_plot(path, "")
     plt = _plt()
     h = result.history
     ep = np.arange(len(h["train_loss"]))

@@ -78,6 +78,24 @@ def specs(cases, controllers, models: dict, fw_root: Path, *, rotation="paper", 
     return out
 
 
+OUTPUT_FILES = ("table3.md", "table3.csv", "table3.json", "fig15_thd.png")
+
+
+def check_outputs(out: Path, cases, controllers, waveforms=()) -> None:
+    """Every path :func:`run_reproduce` writes under ``out``, checked before the work (a one-line
+    ConfigError): the folder, its tables and figures, the generated C folders it replaces."""
+    from ..fileio import check_generated_dir, check_out_dir, check_out_file
+    out = check_out_dir(out, "--out")
+    for name in (*OUTPUT_FILES, *(f"waveforms_{c}.png" for c in waveforms)):
+        check_out_file(out / name)
+    fw_root = out / "firmware"
+    if "c_ann_q16" in controllers:
+        check_generated_dir(fw_root / "ann")
+    if "c_mpc_q32" in controllers:
+        for case in cases:
+            check_generated_dir(fw_root / "mpc" / case)
+
+
 def prepare_firmware(models: dict, fw_root: Path, controllers) -> None:
     """The ANN C does not depend on the plant: generate and compile it once, before the workers
     start (they then only load the cached extension)."""
@@ -254,7 +272,7 @@ def run_reproduce(cases, controllers, models: dict, out: Path, *, workers=2, sch
     meta = {"annmpc_version": __version__, "rotation": rotation, "t_end_s": t_end, "workers": workers,
             "dask_scheduler": scheduler, "wall_s": time.perf_counter() - t0,
             "models": {k: str(v) for k, v in models.items()},
-            "outputs": [str(Path(out) / n) for n in ("table3.md", "table3.csv", "table3.json", "fig15_thd.png")]}
+            "outputs": [str(Path(out) / n) for n in OUTPUT_FILES]}
     return write_outputs(Path(out), rows, controllers, meta)
 
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import ConfigError
+from ..fileio import MANIFEST_SCHEMA
 
 DEFAULT_CFLAGS = ("-std=c99", "-O2")
 _LOADED: dict = {}
@@ -47,7 +48,7 @@ def read_manifest(directory) -> dict:
         raise ConfigError(f"no manifest.json in {d} (run `make firmware` first)") from None
     except json.JSONDecodeError as e:
         raise ConfigError(f"{path} is not valid JSON: {e.msg}") from None
-    if m.get("schema") != "annmpc.manifest/1":
+    if m.get("schema") != MANIFEST_SCHEMA:
         raise ConfigError(f"{path}: unknown manifest schema {m.get('schema')!r}")
     for name, digest in m.get("files", {}).items():
         f = d / name

@@ -165,7 +165,7 @@ class Firmware:
                    "files": {f: hashlib.sha256(t.encode()).hexdigest() for f, t in sorted(files.items())}}
             d = _sil_gen_dir() / hashlib.sha256(json.dumps(man, sort_keys=True).encode()).hexdigest()[:16]
             if not (d / "manifest.json").is_file():
-                from ..codegen.render import atomic_dir
+                from ..fileio import atomic_dir
                 with atomic_dir(d) as tmp:
                     for f, t in sorted(files.items()):
                         (tmp / f).write_text(t, encoding="utf-8")

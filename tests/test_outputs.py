@@ -1,0 +1,215 @@
+"""Where annmpc writes: no output replaces what annmpc did not write, every output path is checked
+before the work (one-line error, exit status 2, nothing written), the writers themselves fail in
+one line, and outputs get the modes the umask asks for."""
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from annmpc.cli import main
+from annmpc.errors import ConfigError
+from conftest import ROOT
+from gen_probe import random_model
+
+
+def _main(capsys, *args):
+    """In-process CLI call: (exit status, stderr). Anything but a ConfigError propagates."""
+    try:
+        rc = main([str(a) for a in args])
+    except SystemExit as e:
+        rc = e.code
+    return rc, capsys.readouterr().err
+
+
+def _one_line_error(rc, err, *needles):
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+def _tree(root: Path) -> dict:
+    """Every entry below ``root`` with its bytes (None for a folder): to show nothing changed."""
+    return {str(p.relative_to(root)): (None if p.is_dir() else p.read_bytes()) for p in sorted(root.rglob("*"))}
+
+
+@pytest.fixture
+def model_file(tmp_path):
+    path = tmp_path / "m1.json"
+    random_model().save(path)
+    return path
+
+
+def _generate(d: Path) -> Path:
+    """A folder as annmpc generates it (controllers and manifest, no porting kit: fast)."""
+    from annmpc.codegen.firmware import generate
+    from annmpc.physics.params import SystemParams
+    generate(random_model(), SystemParams(), d)
+    return d
+
+
+# ------------------------------------------------------------------ 1. a folder annmpc replaces
+def _user_folder(tmp_path, model_file):
+    d = tmp_path / "mine"
+    (d / "sub").mkdir(parents=True)
+    (d / "notes.txt").write_text("my notes\n")
+    (d / "sub" / "data.csv").write_text("1,2\n")
+    return d, "not a folder annmpc generated"
+
+
+def _firmware_c_copy(tmp_path, model_file):
+    """The repository's firmware_c: hand-written headers, README, the F28335 example."""
+    import shutil
+    d = tmp_path / "firmware_c"
+    shutil.copytree(ROOT / "firmware_c", d, ignore=shutil.ignore_patterns("generated", "__pycache__"))
+    assert (d / "README.md").is_file() and (d / "f28335_example").is_dir()
+    return d, "not a folder annmpc generated"
+
+
+def _the_model_itself(tmp_path, model_file):
+    return model_file, "is a file, not a folder"
+
+
+def _generated_plus_a_file(tmp_path, model_file):
+    d = _generate(tmp_path / "gen")
+    (d / "my_board.c").write_text("int board;\n")
+    return d, "1 entry annmpc did not write (my_board.c)"
+
+
+def _generated_with_an_edit(tmp_path, model_file):
+    d = _generate(tmp_path / "gen")
+    with open(d / "annmpc_types.h", "a") as fh:
+        fh.write("/* adapted by hand */\n")
+    return d, "annmpc_types.h was changed after annmpc wrote it"
+
+
+@pytest.mark.parametrize("setup", [_user_folder, _firmware_c_copy, _the_model_itself, _generated_plus_a_file,
+                                   _generated_with_an_edit])
+def test_firmware_never_replaces_what_annmpc_did_not_write(tmp_path, capsys, model_file, setup):
+    target, needle = setup(tmp_path, model_file)
+    before = _tree(tmp_path)
+    rc, err = _main(capsys, "firmware", "--model", model_file, "--out", target, "--golden-steps", "10")
+    _one_line_error(rc, err, f"--out {target}", needle)
+    assert _tree(tmp_path) == before                       # nothing touched, no temporary folder left
+
+
+def test_firmware_replaces_a_folder_it_generated_and_fills_an_empty_one(tmp_path, capsys, model_file):
+    gen, empty = _generate(tmp_path / "gen"), tmp_path / "empty"
+    empty.mkdir()
+    for d in (gen, empty):
+        rc, err = _main(capsys, "firmware", "--model", model_file, "--out", d, "--golden-steps", "10")
+        assert rc == 0, err
+        m = json.loads((d / "manifest.json").read_text())
+        assert "porting_kit" in m and set(m["files"]) == {p.name for p in d.iterdir()} - {"manifest.json"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "gen", "m1.json"]
+
+
+def test_every_whole_folder_writer_refuses_a_users_folder(tmp_path):
+    """The last line of defence is atomic_dir itself: codegen (reproduce's C, SIL's regenerated MPC)
+    refuses a folder of the user's even when no command checked it first."""
+    from annmpc.codegen.firmware import generate
+    from annmpc.fileio import atomic_dir
+    from annmpc.physics.params import SystemParams
+    d, _ = _user_folder(tmp_path, None)
+    before = _tree(tmp_path)
+    with pytest.raises(ConfigError, match="not a folder annmpc generated"):
+        generate(random_model(), SystemParams(), d)
+    with pytest.raises(ConfigError, match="is a file, not a folder"), atomic_dir(d / "notes.txt"):
+        pass
+    assert _tree(tmp_path) == before
+
+
+def test_reproduce_checks_the_c_folders_it_replaces_before_training(tmp_path, capsys):
+    out, cache = tmp_path / "out", tmp_path / "cache"
+    (out / "firmware" / "ann").mkdir(parents=True)
+    (out / "firmware" / "ann" / "keep.txt").write_text("mine\n")
+    rc, err = _main(capsys, "reproduce", "--cases", "S1", "--controllers", "c_ann_q16", "--workers", "1",
+                    "--cache", cache, "--out", out)
+    _one_line_error(rc, err, "firmware/ann", "not a folder annmpc generated")
+    assert not cache.exists() and (out / "firmware" / "ann" / "keep.txt").read_text() == "mine\n"
+
+
+# ------------------------------------------------------------------ 2. output paths, before the work
+CONDS = '[[conditions]]\nname = "a"\nt_end = 0.11\nload = { kind = "resistive", R = 10 }\n'
+
+
+@pytest.mark.parametrize("args, needle", [
+    (("import", "--matlab", "{net}", "--out", "{dir}"), "--out {dir} is a directory"),
+    (("export", "--model", "{model}", "--onnx", "{dir}"), "--onnx {dir} is a directory"),
+    (("selftest", "--firmware", "{nowhere}", "--targets", "host", "--out", "{dir}"), "--out {dir} is a directory"),
+    (("simulate", "--t-end", "0.11", "--save", "{dir}"), "--save {dir} is a directory"),
+    (("simulate", "--t-end", "0.11", "--plot", "{tmp}/x.txt"), ".png, .pdf, .svg"),
+    (("sweep", "--conditions", "{conds}", "--workers", "1", "--out", "{dir}"), "--out {dir} is a directory"),
+    (("sweep", "--conditions", "{conds}", "--workers", "1", "--out", "{file}/rows.json"),
+     "{file} is a file, not a folder"),
+    (("budget", "--firmware", "{nowhere}", "--out", "{file}"), "--out {file} is a file, not a folder"),
+    (("budget", "--firmware", "{nowhere}", "--out", "{tmp}"), "budget.json is a directory"),
+    (("reproduce", "--cases", "S1", "--controllers", "mpc", "--workers", "1", "--cache", "{tmp}/cache",
+      "--out", "{file}"), "--out {file} is a file, not a folder"),
+    (("reproduce", "--cases", "S1", "--controllers", "mpc", "--workers", "1", "--cache", "{tmp}/cache",
+      "--out", "{tmp}", "--figures", "S1"), "waveforms_S1.png is a directory"),
+    (("sil", "--firmware", "{nowhere}", "--plot", "{tmp}/x.json"), ".png, .pdf, .svg"),
+    (("train", "--dataset", "{nowhere}", "--out", "{tmp}/m.json", "--plot", "{tmp}/c.txt"), ".png, .pdf, .svg"),
+    (("dataset", "--conditions", "{conds}", "--workers", "1", "--out", "{tmp}/d.npz"), "d.json is a directory"),
+    (("firmware", "--model", "{model}", "--out", "{file}/fw"), "{file} is a file, not a folder"),
+])
+def test_outputs_are_checked_before_the_work(tmp_path, capsys, model_file, args, needle):
+    d, f, conds = tmp_path / "d", tmp_path / "afile", tmp_path / "c.toml"
+    d.mkdir()
+    f.write_text("x")
+    conds.write_text(CONDS)
+    (tmp_path / "net.m").write_text("function y = net(x)\n")
+    for blocker in ("budget.json", "waveforms_S1.png", "d.json"):    # outputs whose path is a folder
+        (tmp_path / blocker).mkdir()
+    where = {"dir": d, "file": f, "conds": conds, "model": model_file, "net": tmp_path / "net.m",
+             "nowhere": tmp_path / "nowhere", "tmp": tmp_path}
+    before = _tree(tmp_path)
+    rc, err = _main(capsys, *(a.format(**where) for a in args))
+    _one_line_error(rc, err, needle.format(**where))
+    assert _tree(tmp_path) == before                       # nothing written, no cache, no temporary file
+
+
+def test_writers_fail_in_one_line(tmp_path):
+    from annmpc.fileio import write_json, write_text
+    from annmpc.report.plots import waveforms
+    (tmp_path / "d").mkdir()
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(ConfigError, match="is a directory"):
+        write_json(tmp_path / "d", {})
+    with pytest.raises(ConfigError, match="f is a file, not a folder"):
+        write_text(tmp_path / "f" / "x.md", "")
+    with pytest.raises(ConfigError, match=r"\.png, \.pdf"):
+        waveforms(None, tmp_path / "x.txt")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d", "f"]
+
+
+def test_every_plot_format_offered_is_one_matplotlib_writes(tmp_path):
+    from annmpc.fileio import PLOT_FORMATS, atomic_path, check_plot
+    from annmpc.report.plots import _plt
+    plt = _plt()
+    fig = plt.figure(figsize=(1, 1))
+    for ext in PLOT_FORMATS:
+        path = check_plot(tmp_path / f"f.{ext}")
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp)
+        assert path.stat().st_size > 0, ext
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------ 4. modes
+@pytest.fixture
+def umask027():
+    old = os.umask(0o027)
+    yield
+    os.umask(old)
+
+
+def test_outputs_get_the_mode_the_umask_asks_for(tmp_path, umask027):
+    from annmpc.fileio import write_json
+    d = _generate(tmp_path / "gen")
+    assert oct(d.stat().st_mode & 0o777) == oct(0o750)                  # mkdtemp alone makes 0700
+    assert {oct(p.stat().st_mode & 0o777) for p in d.iterdir()} == {oct(0o640)}
+    write_json(tmp_path / "x.json", {})
+    assert oct((tmp_path / "x.json").stat().st_mode & 0o777) == oct(0o640)    # mkstemp alone makes 0600
