@@ -1,6 +1,6 @@
 """Where annmpc writes: no output replaces what annmpc did not write, every output path is checked
 before the work (one-line error, exit status 2, nothing written), the writers themselves fail in
-one line, and outputs get the modes the umask asks for."""
+one line, a corrupt cache entry is rebuilt, and outputs get the modes the umask asks for."""
 import json
 import os
 from pathlib import Path
@@ -196,6 +196,74 @@ def test_every_plot_format_offered_is_one_matplotlib_writes(tmp_path):
             fig.savefig(tmp)
         assert path.stat().st_size > 0, ext
     plt.close(fig)
+
+
+# ------------------------------------------------------------------ 3. a corrupt cache entry
+@pytest.fixture
+def fast_pipeline(monkeypatch):
+    """The cached steps with stand-in experts and trainings (the cache logic is what is tested);
+    ``built`` records what each call built."""
+    from annmpc.learn import dataset, hardware, pipeline, train
+    from annmpc.physics.conditions import Condition, get_condition
+    conds = [Condition("T1-short", get_condition("T1").params, get_condition("T1").load, 0.004)]
+    small = dataset.build_dataset(conds, progress=False)
+    built = []
+
+    def build(*_a, **_k):
+        built.append("dataset")
+        return small
+
+    def fit(*_a, **_k):
+        built.append("model")
+        return train.TrainResult(random_model(seed=len(built)), {"test_accuracy": 0.5})
+    monkeypatch.setattr(dataset, "build_dataset", build)
+    monkeypatch.setattr(train, "train", fit)
+    monkeypatch.setattr(hardware, "expert_dataset", build)
+    monkeypatch.setattr(hardware, "train_hardware", lambda *a, **k: (fit().model, {"test_accuracy": 0.5}))
+    return pipeline, built
+
+
+@pytest.mark.parametrize("entry, kind", [("model70-*.json", "model"), ("dataset70-*.npz", "dataset")])
+def test_a_corrupt_cache_entry_is_rebuilt(tmp_path, capsys, fast_pipeline, entry, kind):
+    from annmpc.control.ann import load_model
+    from annmpc.learn.dataset import load_dataset
+    pipeline, built = fast_pipeline
+    cache = tmp_path / "cache"
+    path, _ = pipeline.ensure_model(cache, 70, quiet=True)
+    assert built == ["dataset", "model"]
+    bad = next(cache.glob(entry))
+    bad.write_bytes(bad.read_bytes()[:200])                 # truncated, as by a crash or a full disk
+    capsys.readouterr()
+    again, _ = pipeline.ensure_model(cache, 70, quiet=True)
+    assert capsys.readouterr().err.strip() == f"annmpc: cache entry {bad} is corrupt: rebuilding"
+    assert again == path and built[2:] == [kind]                        # just that entry rebuilt
+    load_model(again)                                                   # both read again
+    load_dataset(next(cache.glob("dataset70-*.npz")))
+    assert [p.name for p in cache.iterdir() if p.name.startswith(".")] == []
+
+
+@pytest.mark.parametrize("entry", ["model", "dataset"])
+def test_a_corrupt_hardware_cache_entry_is_rebuilt(tmp_path, capsys, fast_pipeline, entry):
+    from annmpc.control.ann import load_model
+    from annmpc.learn.dataset import load_dataset
+    from annmpc.learn.hardware import hardware_spec_from
+    from annmpc.physics.params import SystemParams
+    pipeline, built = fast_pipeline
+    spec = hardware_spec_from(SystemParams())
+    cache = tmp_path / "cache"
+    path, _ = pipeline.ensure_hardware_model(cache, spec, quiet=True)
+    mpath, dpath = next(cache.glob("hardware-h1-*.json")), next(cache.glob("hardware-h1-dataset-*.npz"))
+    assert path == mpath and built == ["dataset", "model"]
+    bad = mpath if entry == "model" else dpath
+    bad.write_bytes(bad.read_bytes()[:200])
+    if entry == "dataset":
+        mpath.unlink()                                  # (a cached model is used without reading its dataset)
+    capsys.readouterr()
+    again, _ = pipeline.ensure_hardware_model(cache, spec, quiet=True)
+    assert capsys.readouterr().err.strip() == f"annmpc: cache entry {bad} is corrupt: rebuilding"
+    assert again == path and built[2:] == (["model"] if entry == "model" else ["dataset", "model"])
+    load_model(mpath)
+    load_dataset(dpath)
 
 
 # ------------------------------------------------------------------ 4. modes

@@ -14,6 +14,7 @@ import json
 import math
 import os
 import shutil
+import sys
 from pathlib import Path
 
 from .errors import ConfigError
@@ -286,3 +287,17 @@ def prune_cache(cache, limit_bytes: float | None = None, keep=()) -> list:
                 total -= size
     return deleted
 
+
+def read_cached(path, load):
+    """A cache entry read with ``load(path)``, or None when there is none or it cannot be read.
+    An entry that does not load (truncated by a crash or a full disk, edited, not what its name
+    says) is reported on stderr in one line and treated as missing: the caller rebuilds it, and
+    writing the new entry (atomically) replaces the bad file."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        return load(path)
+    except (ConfigError, OSError, ValueError, KeyError, TypeError, AttributeError):
+        print(f"annmpc: cache entry {path} is corrupt: rebuilding", file=sys.stderr, flush=True)
+        return None

@@ -59,12 +59,14 @@ def cmd_reproduce(a) -> int:
 def _paper_model(cache: Path, directory, quiet: bool):
     import hashlib
 
+    from ..control.ann import load_model
+    from ..fileio import read_cached
     from ..learn.dataset import import_paper_dataset
     from ..learn.pipeline import log
     from ..learn.train import TrainConfig, train
     ds = import_paper_dataset(directory)
     path = cache / f"model-paper-{hashlib.sha256(ds.sha256.encode()).hexdigest()[:16]}.json"
-    if not path.is_file():
+    if read_cached(path, load_model) is None:
         log("train: the paper's published dataset ...", quiet)
         train(ds, TrainConfig(), progress=not quiet).model.save(path)
     return path

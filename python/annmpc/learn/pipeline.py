@@ -7,6 +7,9 @@ the version string alone did not change when the expert or the plant did, and a 
 before such a change was reused as if it were current. A changed input or a changed computation
 gives a new key, never a stale hit; the price is a rebuild (about 80 s for the default network)
 after any edit of those sources.
+
+An entry that does not load (a truncated or edited file) is reported on stderr and rebuilt, the
+bad file replaced atomically (fileio.read_cached): never trusted, never a dead end.
 """
 from __future__ import annotations
 
@@ -65,15 +68,15 @@ def _used(cache: Path, *paths, quiet: bool = False) -> None:
 
 def _dataset(cache: Path, only: int, quiet: bool, workers: int):
     """(dataset, path) from the cache or built; the caller marks what it used (:func:`_used`)."""
-    from ..fileio import cache_limit_bytes
+    from ..fileio import cache_limit_bytes, read_cached
     from ..physics.conditions import training_conditions
     from .dataset import build_dataset, load_dataset
     cache_limit_bytes()                          # a bad ANNMPC_CACHE_MB fails before any work
     conds = training_conditions(only)
     key = _key({"v": __version__, "conditions": [c.name for c in conds], "kind": "dataset"})
     path = Path(cache) / f"dataset{only}-{key}.npz"
-    if path.is_file():
-        ds = load_dataset(path)
+    ds = read_cached(path, load_dataset)
+    if ds is not None:
         log(f"dataset: cached {path} ({len(ds.y)} samples)", quiet)
         return ds, path
     log(f"dataset: running the FS-MPC expert over {len(conds)} training conditions ...", quiet)
@@ -94,13 +97,15 @@ def ensure_dataset(cache: Path, only: int = 70, *, quiet: bool = False, workers:
 def ensure_model(cache: Path, only: int = 70, *, hidden: int = 15, seed: int = 0, quiet: bool = False,
                  workers: int = 2):
     """The paper's MLP trained with SCG on :func:`ensure_dataset`; returns (model path, dataset)."""
+    from ..control.ann import load_model
+    from ..fileio import read_cached
     from .train import TrainConfig, train
     ds, dpath = _dataset(cache, only, quiet, workers)     # pruned once below, with the model kept
     cfg = TrainConfig(hidden=hidden, seed=seed)
     key = _key({"dataset": ds.sha256, "cfg": cfg.optimizer_settings(), "hidden": hidden, "seed": seed,
                 "v": __version__})
     path = Path(cache) / f"model{only}-{key}.json"
-    if path.is_file():
+    if read_cached(path, load_model) is not None:
         log(f"model: cached {path}", quiet)
         _used(cache, dpath, path, quiet=quiet)
         return path, ds
@@ -125,7 +130,8 @@ def ensure_hardware_model(cache: Path, spec, *, quiet: bool = False, workers: in
     """The hardware profile's network for ``spec`` (learn.hardware): expert data and model cached
     by content key; returns (model path, report): the training report, or {"cached": True} (the
     model's meta holds its rounds)."""
-    from ..fileio import cache_limit_bytes
+    from ..control.ann import load_model
+    from ..fileio import cache_limit_bytes, read_cached
     from .dataset import load_dataset
     from .hardware import envelope, expert_dataset, train_hardware
     cache_limit_bytes()                          # a bad ANNMPC_CACHE_MB fails before any work
@@ -133,13 +139,13 @@ def ensure_hardware_model(cache: Path, spec, *, quiet: bool = False, workers: in
     cache = Path(cache)
     mpath = cache / f"hardware-h{spec.horizon}-{mkey}.json"
     dpath = cache / f"hardware-h{spec.horizon}-dataset-{dkey}.npz"
-    if mpath.is_file():
+    if read_cached(mpath, load_model) is not None:
         log(f"model: cached {mpath}", quiet)
         _used(cache, mpath, quiet=quiet)
         return mpath, {"cached": True}
     t0 = time.perf_counter()
-    if dpath.is_file():
-        ds = load_dataset(dpath)
+    ds = read_cached(dpath, load_dataset)
+    if ds is not None:
         log(f"dataset: cached {dpath} ({len(ds.y)} samples)", quiet)
     else:
         log(f"dataset: the delay-compensated FS-MPC (horizon {spec.horizon}) over {len(envelope(spec))} runs of "
