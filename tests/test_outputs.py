@@ -1,8 +1,10 @@
 """Where annmpc writes: no output replaces what annmpc did not write, every output path is checked
 before the work (one-line error, exit status 2, nothing written), the writers themselves fail in
-one line, a corrupt cache entry is rebuilt, and outputs get the modes the umask asks for."""
+one line, a corrupt cache entry is rebuilt, outputs get the modes the umask asks for, and a cost
+model with nonsense numbers is refused when it is read."""
 import json
 import os
+import re
 from pathlib import Path
 
 import pytest
@@ -281,3 +283,54 @@ def test_outputs_get_the_mode_the_umask_asks_for(tmp_path, umask027):
     assert {oct(p.stat().st_mode & 0o777) for p in d.iterdir()} == {oct(0o640)}
     write_json(tmp_path / "x.json", {})
     assert oct((tmp_path / "x.json").stat().st_mode & 0o777) == oct(0o640)    # mkstemp alone makes 0600
+
+
+# ------------------------------------------------------------------ 5. the cost model
+def _drop_table(text: str, header: str) -> str:
+    """``text`` without the TOML table ``[header]`` (up to the next table or section comment)."""
+    return re.sub(rf"^\[{re.escape(header)}\]\n(?:(?!\[|# -).*\n)*", "", text, count=1, flags=re.MULTILINE)
+
+
+def _set(key: str, value: str, table: str):
+    def edit(text):
+        start = text.index(f"[{table}]\n")
+        i = text.index(f"\n{key} = ", start) + 1
+        j = text.index("\n", i)
+        return text[:i] + (f"{key} = {value}" if value is not None else "") + text[j:]
+    return edit
+
+
+@pytest.mark.parametrize("edit, field", [
+    (_set("clock_hz", "-150_000_000", "target"), "[target] clock_hz"),
+    (_set("clock_hz", "nan", "target"), "[target] clock_hz"),
+    (_set("clock_hz", '"fast"', "target"), "[target] clock_hz"),
+    (_set("clock_hz", None, "target"), "[target] has no clock_hz"),
+    (_set("cycles", "[-1, 2]", "ops.f32_mac"), "[ops.f32_mac] cycles"),
+    (_set("cycles", "[3, 1]", "ops.f32_mul"), "[ops.f32_mul] cycles"),
+    (_set("cycles", "[1]", "ops.f32_add"), "[ops.f32_add] cycles"),
+    (_set("cycles", None, "ops.f32_abs"), "[ops.f32_abs] has no cycles"),
+    (lambda t: _drop_table(t, "ops.isr_entry_exit"), "missing [ops.isr_entry_exit]"),
+    (lambda t: _drop_table(t, "memory"), "missing [memory]"),
+    (_set("flash_fpu_speed_factor", "0", "memory"), "[memory] flash_fpu_speed_factor"),
+    (_set("flash_wait_states", "-5", "memory"), "[memory] flash_wait_states"),
+    (_set("published_cycles", "-84", "calibration.fpu_fir_32"), "[calibration.fpu_fir_32] published_cycles"),
+])
+def test_a_nonsense_cost_model_is_refused_naming_the_file_and_field(tmp_path, capsys, edit, field):
+    from annmpc.report.budget import load_target, target_path
+    text = target_path().read_text()
+    bad = tmp_path / "custom.toml"
+    bad.write_text(edit(text))
+    assert bad.read_text() != text
+    with pytest.raises(ConfigError) as e:
+        load_target(str(bad))
+    assert str(bad) in str(e.value) and field in str(e.value), e.value
+    out = tmp_path / "budget"
+    rc, err = _main(capsys, "budget", "--target", bad, "--firmware", tmp_path / "nowhere", "--out", out)
+    _one_line_error(rc, err, str(bad), field)
+    assert not out.exists()
+
+
+def test_the_shipped_cost_model_passes_its_checks():
+    from annmpc.report.budget import REQUIRED_OPS, load_target
+    t = load_target()
+    assert set(REQUIRED_OPS) <= set(t["ops"]) and t["target"]["clock_hz"] == 150e6

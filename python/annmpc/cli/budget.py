@@ -41,6 +41,7 @@ def cmd_budget(a) -> int:
     out = check_out_dir(a.out, "--out")
     for name in OUTPUT_FILES:
         check_out_file(out / name)
+    budget.load_target(a.target)                 # a bad cost model fails before the work, naming the field
     if not (Path(a.firmware) / "manifest.json").is_file():
         raise UsageError(f"no manifest.json in {a.firmware} (run `make firmware` first, or pass --firmware DIR)")
     measured = meas.load_measured(a.measured) if a.measured else None        # a bad file fails before the work

@@ -61,13 +61,78 @@ def load_target(name: str = DEFAULT_TARGET) -> dict:
             t = tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError(f"no cost model {path}") from None
+    except OSError as e:
+        raise ConfigError(f"cannot read cost model {path}: {e.strerror or e}") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: {e}") from None
-    for k in ("target", "ops", "memory"):
-        if k not in t:
-            raise ConfigError(f"{path}: missing [{k}]")
+    check_target(t, path)
     t["_path"] = str(path)
     return t
+
+
+# The operations the generator counts (codegen/targets/README.md, "Operation names"): a cost model
+# must price each one. Other [ops.*] entries (rptb_setup, f32_i2f, ...) are optional.
+REQUIRED_OPS = ("f32_mac", "f32_mul", "f32_add", "f32_cmp", "f32_abs", "f32_load", "f32_store", "f32_mov", "f32_f2i",
+                "f32_div", "f32_tanh_libm", "q16_mac", "q16_dmac", "q32_mac", "q32_qmacl", "i64_mul_rts", "q32_mul",
+                "i32_add", "i32_cmp", "i32_min", "i32_sat", "i32_shift", "i32_load", "i32_store", "i32_mov",
+                "ptr_load", "rpt_setup", "table_lookup", "branch_taken", "branch_not_taken", "loop_iter",
+                "call_return", "isr_entry_exit")
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def check_target(t: dict, path) -> None:
+    """A cost model's numbers, checked when it is read (a one-line ConfigError naming the file and
+    the field): a positive finite clock, every op's cycles a pair 0 <= best <= worst, every op the
+    generator counts priced, flash wait states >= 0 and speed factors > 0, calibration kernels with
+    a positive published figure and non-negative counts of priced ops."""
+    def bad(field: str, what: str, got) -> ConfigError:
+        return ConfigError(f"{path}: {field} must be {what}, got {got!r}")
+
+    for k in ("target", "ops", "memory"):
+        if not isinstance(t.get(k), dict):
+            raise ConfigError(f"{path}: missing [{k}]")
+    if "clock_hz" not in t["target"]:
+        raise ConfigError(f"{path}: [target] has no clock_hz")
+    clock = t["target"]["clock_hz"]
+    if not (_number(clock) and clock > 0):
+        raise bad("[target] clock_hz", "a positive finite number of Hz", clock)
+    missing = [op for op in REQUIRED_OPS if op not in t["ops"]]
+    if missing:
+        raise ConfigError(f"{path}: missing [ops.{missing[0]}]" + (f" and {len(missing) - 1} more operation(s) the "
+                          "generator counts" if len(missing) > 1 else " (an operation the generator counts)"))
+    for op, entry in t["ops"].items():
+        c = entry.get("cycles") if isinstance(entry, dict) else None
+        if c is None:
+            raise ConfigError(f"{path}: [ops.{op}] has no cycles = [best, worst]")
+        if not (isinstance(c, list) and len(c) == 2 and all(_number(x) and x >= 0 for x in c) and c[0] <= c[1]):
+            raise bad(f"[ops.{op}] cycles", "[best, worst] with 0 <= best <= worst (finite numbers)", c)
+    mem = t["memory"]
+    for k, lo in (("flash_wait_states", "a finite number >= 0"), ("flash_fpu_speed_factor", "a finite number > 0"),
+                  ("flash_iqmath_speed_factor", "a finite number > 0")):
+        if k not in mem:
+            raise ConfigError(f"{path}: [memory] has no {k}")
+        v = mem[k]
+        if not (_number(v) and (v >= 0 if k == "flash_wait_states" else v > 0)):
+            raise bad(f"[memory] {k}", lo, v)
+    cal = t.get("calibration", {})
+    if not isinstance(cal, dict):
+        raise ConfigError(f"{path}: calibration must be a table of [calibration.<kernel>] tables")
+    for name, c in cal.items():
+        field = f"[calibration.{name}]"
+        if not isinstance(c, dict) or "published_cycles" not in c or not isinstance(c.get("ops"), dict):
+            raise ConfigError(f"{path}: {field} needs published_cycles and ops = {{ op = count, ... }}")
+        if not (_number(c["published_cycles"]) and c["published_cycles"] > 0):
+            raise bad(f"{field} published_cycles", "a positive finite number", c["published_cycles"])
+        for op, n in c["ops"].items():
+            if op not in t["ops"]:
+                raise ConfigError(f"{path}: {field} ops counts {op!r}, which has no [ops.{op}] entry")
+            if not (_number(n) and n >= 0):
+                raise bad(f"{field} ops.{op}", "a count >= 0", n)
+        if c.get("estimate_basis", "mean") not in BASES:
+            raise bad(f"{field} estimate_basis", f"one of {', '.join(BASES)}", c.get("estimate_basis"))
 
 
 def op_cycles(target: dict, op: str) -> tuple:
