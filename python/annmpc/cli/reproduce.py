@@ -21,7 +21,7 @@ def _add_engine_args(p) -> None:
 def cmd_reproduce(a) -> int:
     from ..learn.pipeline import ensure_model
     from ..physics.conditions import parse_case_list
-    from ..report.reproduce import ALL_CONTROLLERS, run_reproduce
+    from ..report.reproduce import ALL_CONTROLLERS, check_outputs, run_reproduce
     cases = parse_case_list(a.cases)
     if any(not c.startswith("S") for c in cases):
         raise UsageError("--cases takes Table III cases S1..S50")
@@ -32,6 +32,7 @@ def cmd_reproduce(a) -> int:
     if "ann_paper" in controllers and not a.paper_dataset:
         raise UsageError("controller ann_paper needs --paper-dataset DIR")
     waveforms = parse_case_list(a.figures) if a.figures else []
+    check_outputs(Path(a.out), cases, controllers, waveforms)
     quiet = a.json
     models = {}
     cache = Path(a.cache)
@@ -56,12 +57,14 @@ def cmd_reproduce(a) -> int:
 def _paper_model(cache: Path, directory, quiet: bool):
     import hashlib
 
+    from ..control.ann import load_model
+    from ..fileio import read_cached
     from ..learn.dataset import import_paper_dataset
     from ..learn.pipeline import log
     from ..learn.train import TrainConfig, train
     ds = import_paper_dataset(directory)
     path = cache / f"model-paper-{hashlib.sha256(ds.sha256.encode()).hexdigest()[:16]}.json"
-    if not path.is_file():
+    if read_cached(path, load_model) is None:
         log("train: the paper's published dataset ...", quiet)
         train(ds, TrainConfig(), progress=not quiet).model.save(path)
     return path
@@ -70,9 +73,11 @@ def _paper_model(cache: Path, directory, quiet: bool):
 def cmd_sweep(a) -> int:
     import numpy as np
 
-    from ..fileio import write_json
+    from ..fileio import check_out_file, write_json
     from ..physics.conditions import load_conditions_file
     from ..report.sweep import run_tasks
+    if a.out:
+        check_out_file(a.out, "--out")
     if a.controller == "ann" and not a.model:
         raise UsageError("--controller ann needs --model model.json")
     if (a.mismatch_L or a.mismatch_C) and a.controller != "mpc":

@@ -109,6 +109,9 @@ def cmd_sil(a) -> int:
     from ..verify.firmware import Firmware, resolve_controllers
     from ..verify.realism import Realism
     from ..verify.toolchain import MeasureError
+    if a.plot:
+        from ..fileio import check_plot
+        check_plot(a.plot)
     if a.t_end is not None and not (math.isfinite(a.t_end) and 0 < a.t_end <= 10.0):
         raise UsageError(f"--t-end must be in (0, 10] s, got {a.t_end:g}")
     if a.pil and a.target != "host":
@@ -179,7 +182,7 @@ def cmd_sil(a) -> int:
         from ..report.plots import waveforms
         base = Path(a.plot)
         for (name, case), (sim_c, sim_py) in sims.items():
-            path = base if len(sims) == 1 else base.with_name(f"{base.stem}-{_short(name)}-{case}{base.suffix or '.png'}")
+            path = base if len(sims) == 1 else base.with_name(f"{base.stem}-{_short(name)}-{case}{base.suffix}")
             row = next(r for r in report["rows"] if r["controller"] == name and r["case"] == case)
             title = (f"SIL {_short(name)} | {case}: {row['load']} | THD C {row['thd_c']:.3f} %, "
                      f"Python {row['thd_python']:.3f} % ({row['thd_windows']} windows; dotted: Python v_ca)")

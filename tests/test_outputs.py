@@ -1,0 +1,336 @@
+"""Where annmpc writes: no output replaces what annmpc did not write, every output path is checked
+before the work (one-line error, exit status 2, nothing written), the writers themselves fail in
+one line, a corrupt cache entry is rebuilt, outputs get the modes the umask asks for, and a cost
+model with nonsense numbers is refused when it is read."""
+import json
+import os
+import re
+from pathlib import Path
+
+import pytest
+
+from annmpc.cli import main
+from annmpc.errors import ConfigError
+from conftest import ROOT
+from gen_probe import random_model
+
+
+def _main(capsys, *args):
+    """In-process CLI call: (exit status, stderr). Anything but a ConfigError propagates."""
+    try:
+        rc = main([str(a) for a in args])
+    except SystemExit as e:
+        rc = e.code
+    return rc, capsys.readouterr().err
+
+
+def _one_line_error(rc, err, *needles):
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+def _tree(root: Path) -> dict:
+    """Every entry below ``root`` with its bytes (None for a folder): to show nothing changed."""
+    return {str(p.relative_to(root)): (None if p.is_dir() else p.read_bytes()) for p in sorted(root.rglob("*"))}
+
+
+@pytest.fixture
+def model_file(tmp_path):
+    path = tmp_path / "m1.json"
+    random_model().save(path)
+    return path
+
+
+def _generate(d: Path) -> Path:
+    """A folder as annmpc generates it (controllers and manifest, no porting kit: fast)."""
+    from annmpc.codegen.firmware import generate
+    from annmpc.physics.params import SystemParams
+    generate(random_model(), SystemParams(), d)
+    return d
+
+
+# ------------------------------------------------------------------ 1. a folder annmpc replaces
+def _user_folder(tmp_path, model_file):
+    d = tmp_path / "mine"
+    (d / "sub").mkdir(parents=True)
+    (d / "notes.txt").write_text("my notes\n")
+    (d / "sub" / "data.csv").write_text("1,2\n")
+    return d, "not a folder annmpc generated"
+
+
+def _firmware_c_copy(tmp_path, model_file):
+    """The repository's firmware_c: hand-written headers, README, the F28335 example."""
+    import shutil
+    d = tmp_path / "firmware_c"
+    shutil.copytree(ROOT / "firmware_c", d, ignore=shutil.ignore_patterns("generated", "__pycache__"))
+    assert (d / "README.md").is_file() and (d / "f28335_example").is_dir()
+    return d, "not a folder annmpc generated"
+
+
+def _the_model_itself(tmp_path, model_file):
+    return model_file, "is a file, not a folder"
+
+
+def _generated_plus_a_file(tmp_path, model_file):
+    d = _generate(tmp_path / "gen")
+    (d / "my_board.c").write_text("int board;\n")
+    return d, "1 entry annmpc did not write (my_board.c)"
+
+
+def _generated_with_an_edit(tmp_path, model_file):
+    d = _generate(tmp_path / "gen")
+    with open(d / "annmpc_types.h", "a") as fh:
+        fh.write("/* adapted by hand */\n")
+    return d, "annmpc_types.h was changed after annmpc wrote it"
+
+
+@pytest.mark.parametrize("setup", [_user_folder, _firmware_c_copy, _the_model_itself, _generated_plus_a_file,
+                                   _generated_with_an_edit])
+def test_firmware_never_replaces_what_annmpc_did_not_write(tmp_path, capsys, model_file, setup):
+    target, needle = setup(tmp_path, model_file)
+    before = _tree(tmp_path)
+    rc, err = _main(capsys, "firmware", "--model", model_file, "--out", target, "--golden-steps", "10")
+    _one_line_error(rc, err, f"--out {target}", needle)
+    assert _tree(tmp_path) == before                       # nothing touched, no temporary folder left
+
+
+def test_firmware_replaces_a_folder_it_generated_and_fills_an_empty_one(tmp_path, capsys, model_file):
+    gen, empty = _generate(tmp_path / "gen"), tmp_path / "empty"
+    empty.mkdir()
+    for d in (gen, empty):
+        rc, err = _main(capsys, "firmware", "--model", model_file, "--out", d, "--golden-steps", "10")
+        assert rc == 0, err
+        m = json.loads((d / "manifest.json").read_text())
+        assert "porting_kit" in m and set(m["files"]) == {p.name for p in d.iterdir()} - {"manifest.json"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "gen", "m1.json"]
+
+
+def test_every_whole_folder_writer_refuses_a_users_folder(tmp_path):
+    """The last line of defence is atomic_dir itself: codegen (reproduce's C, SIL's regenerated MPC)
+    refuses a folder of the user's even when no command checked it first."""
+    from annmpc.codegen.firmware import generate
+    from annmpc.fileio import atomic_dir
+    from annmpc.physics.params import SystemParams
+    d, _ = _user_folder(tmp_path, None)
+    before = _tree(tmp_path)
+    with pytest.raises(ConfigError, match="not a folder annmpc generated"):
+        generate(random_model(), SystemParams(), d)
+    with pytest.raises(ConfigError, match="is a file, not a folder"), atomic_dir(d / "notes.txt"):
+        pass
+    assert _tree(tmp_path) == before
+
+
+def test_reproduce_checks_the_c_folders_it_replaces_before_training(tmp_path, capsys):
+    out, cache = tmp_path / "out", tmp_path / "cache"
+    (out / "firmware" / "ann").mkdir(parents=True)
+    (out / "firmware" / "ann" / "keep.txt").write_text("mine\n")
+    rc, err = _main(capsys, "reproduce", "--cases", "S1", "--controllers", "c_ann_q16", "--workers", "1",
+                    "--cache", cache, "--out", out)
+    _one_line_error(rc, err, "firmware/ann", "not a folder annmpc generated")
+    assert not cache.exists() and (out / "firmware" / "ann" / "keep.txt").read_text() == "mine\n"
+
+
+# ------------------------------------------------------------------ 2. output paths, before the work
+CONDS = '[[conditions]]\nname = "a"\nt_end = 0.11\nload = { kind = "resistive", R = 10 }\n'
+
+
+@pytest.mark.parametrize("args, needle", [
+    (("import", "--matlab", "{net}", "--out", "{dir}"), "--out {dir} is a directory"),
+    (("export", "--model", "{model}", "--onnx", "{dir}"), "--onnx {dir} is a directory"),
+    (("selftest", "--firmware", "{nowhere}", "--targets", "host", "--out", "{dir}"), "--out {dir} is a directory"),
+    (("simulate", "--t-end", "0.11", "--save", "{dir}"), "--save {dir} is a directory"),
+    (("simulate", "--t-end", "0.11", "--plot", "{tmp}/x.txt"), ".png, .pdf, .svg"),
+    (("sweep", "--conditions", "{conds}", "--workers", "1", "--out", "{dir}"), "--out {dir} is a directory"),
+    (("sweep", "--conditions", "{conds}", "--workers", "1", "--out", "{file}/rows.json"),
+     "{file} is a file, not a folder"),
+    (("budget", "--firmware", "{nowhere}", "--out", "{file}"), "--out {file} is a file, not a folder"),
+    (("budget", "--firmware", "{nowhere}", "--out", "{tmp}"), "budget.json is a directory"),
+    (("reproduce", "--cases", "S1", "--controllers", "mpc", "--workers", "1", "--cache", "{tmp}/cache",
+      "--out", "{file}"), "--out {file} is a file, not a folder"),
+    (("reproduce", "--cases", "S1", "--controllers", "mpc", "--workers", "1", "--cache", "{tmp}/cache",
+      "--out", "{tmp}", "--figures", "S1"), "waveforms_S1.png is a directory"),
+    (("sil", "--firmware", "{nowhere}", "--plot", "{tmp}/x.json"), ".png, .pdf, .svg"),
+    (("train", "--dataset", "{nowhere}", "--out", "{tmp}/m.json", "--plot", "{tmp}/c.txt"), ".png, .pdf, .svg"),
+    (("dataset", "--conditions", "{conds}", "--workers", "1", "--out", "{tmp}/d.npz"), "d.json is a directory"),
+    (("firmware", "--model", "{model}", "--out", "{file}/fw"), "{file} is a file, not a folder"),
+])
+def test_outputs_are_checked_before_the_work(tmp_path, capsys, model_file, args, needle):
+    d, f, conds = tmp_path / "d", tmp_path / "afile", tmp_path / "c.toml"
+    d.mkdir()
+    f.write_text("x")
+    conds.write_text(CONDS)
+    (tmp_path / "net.m").write_text("function y = net(x)\n")
+    for blocker in ("budget.json", "waveforms_S1.png", "d.json"):    # outputs whose path is a folder
+        (tmp_path / blocker).mkdir()
+    where = {"dir": d, "file": f, "conds": conds, "model": model_file, "net": tmp_path / "net.m",
+             "nowhere": tmp_path / "nowhere", "tmp": tmp_path}
+    before = _tree(tmp_path)
+    rc, err = _main(capsys, *(a.format(**where) for a in args))
+    _one_line_error(rc, err, needle.format(**where))
+    assert _tree(tmp_path) == before                       # nothing written, no cache, no temporary file
+
+
+def test_writers_fail_in_one_line(tmp_path):
+    from annmpc.fileio import write_json, write_text
+    from annmpc.report.plots import waveforms
+    (tmp_path / "d").mkdir()
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(ConfigError, match="is a directory"):
+        write_json(tmp_path / "d", {})
+    with pytest.raises(ConfigError, match="f is a file, not a folder"):
+        write_text(tmp_path / "f" / "x.md", "")
+    with pytest.raises(ConfigError, match=r"\.png, \.pdf"):
+        waveforms(None, tmp_path / "x.txt")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d", "f"]
+
+
+def test_every_plot_format_offered_is_one_matplotlib_writes(tmp_path):
+    from annmpc.fileio import PLOT_FORMATS, atomic_path, check_plot
+    from annmpc.report.plots import _plt
+    plt = _plt()
+    fig = plt.figure(figsize=(1, 1))
+    for ext in PLOT_FORMATS:
+        path = check_plot(tmp_path / f"f.{ext}")
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp)
+        assert path.stat().st_size > 0, ext
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------ 3. a corrupt cache entry
+@pytest.fixture
+def fast_pipeline(monkeypatch):
+    """The cached steps with stand-in experts and trainings (the cache logic is what is tested);
+    ``built`` records what each call built."""
+    from annmpc.learn import dataset, hardware, pipeline, train
+    from annmpc.physics.conditions import Condition, get_condition
+    conds = [Condition("T1-short", get_condition("T1").params, get_condition("T1").load, 0.004)]
+    small = dataset.build_dataset(conds, progress=False)
+    built = []
+
+    def build(*_a, **_k):
+        built.append("dataset")
+        return small
+
+    def fit(*_a, **_k):
+        built.append("model")
+        return train.TrainResult(random_model(seed=len(built)), {"test_accuracy": 0.5})
+    monkeypatch.setattr(dataset, "build_dataset", build)
+    monkeypatch.setattr(train, "train", fit)
+    monkeypatch.setattr(hardware, "expert_dataset", build)
+    monkeypatch.setattr(hardware, "train_hardware", lambda *a, **k: (fit().model, {"test_accuracy": 0.5}))
+    return pipeline, built
+
+
+@pytest.mark.parametrize("entry, kind", [("model70-*.json", "model"), ("dataset70-*.npz", "dataset")])
+def test_a_corrupt_cache_entry_is_rebuilt(tmp_path, capsys, fast_pipeline, entry, kind):
+    from annmpc.control.ann import load_model
+    from annmpc.learn.dataset import load_dataset
+    pipeline, built = fast_pipeline
+    cache = tmp_path / "cache"
+    path, _ = pipeline.ensure_model(cache, 70, quiet=True)
+    assert built == ["dataset", "model"]
+    bad = next(cache.glob(entry))
+    bad.write_bytes(bad.read_bytes()[:200])                 # truncated, as by a crash or a full disk
+    capsys.readouterr()
+    again, _ = pipeline.ensure_model(cache, 70, quiet=True)
+    assert capsys.readouterr().err.strip() == f"annmpc: cache entry {bad} is corrupt: rebuilding"
+    assert again == path and built[2:] == [kind]                        # just that entry rebuilt
+    load_model(again)                                                   # both read again
+    load_dataset(next(cache.glob("dataset70-*.npz")))
+    assert [p.name for p in cache.iterdir() if p.name.startswith(".")] == []
+
+
+@pytest.mark.parametrize("entry", ["model", "dataset"])
+def test_a_corrupt_hardware_cache_entry_is_rebuilt(tmp_path, capsys, fast_pipeline, entry):
+    from annmpc.control.ann import load_model
+    from annmpc.learn.dataset import load_dataset
+    from annmpc.learn.hardware import hardware_spec_from
+    from annmpc.physics.params import SystemParams
+    pipeline, built = fast_pipeline
+    spec = hardware_spec_from(SystemParams())
+    cache = tmp_path / "cache"
+    path, _ = pipeline.ensure_hardware_model(cache, spec, quiet=True)
+    mpath, dpath = next(cache.glob("hardware-h1-*.json")), next(cache.glob("hardware-h1-dataset-*.npz"))
+    assert path == mpath and built == ["dataset", "model"]
+    bad = mpath if entry == "model" else dpath
+    bad.write_bytes(bad.read_bytes()[:200])
+    if entry == "dataset":
+        mpath.unlink()                                  # (a cached model is used without reading its dataset)
+    capsys.readouterr()
+    again, _ = pipeline.ensure_hardware_model(cache, spec, quiet=True)
+    assert capsys.readouterr().err.strip() == f"annmpc: cache entry {bad} is corrupt: rebuilding"
+    assert again == path and built[2:] == (["model"] if entry == "model" else ["dataset", "model"])
+    load_model(mpath)
+    load_dataset(dpath)
+
+
+# ------------------------------------------------------------------ 4. modes
+@pytest.fixture
+def umask027():
+    old = os.umask(0o027)
+    yield
+    os.umask(old)
+
+
+def test_outputs_get_the_mode_the_umask_asks_for(tmp_path, umask027):
+    from annmpc.fileio import write_json
+    d = _generate(tmp_path / "gen")
+    assert oct(d.stat().st_mode & 0o777) == oct(0o750)                  # mkdtemp alone makes 0700
+    assert {oct(p.stat().st_mode & 0o777) for p in d.iterdir()} == {oct(0o640)}
+    write_json(tmp_path / "x.json", {})
+    assert oct((tmp_path / "x.json").stat().st_mode & 0o777) == oct(0o640)    # mkstemp alone makes 0600
+
+
+# ------------------------------------------------------------------ 5. the cost model
+def _drop_table(text: str, header: str) -> str:
+    """``text`` without the TOML table ``[header]`` (up to the next table or section comment)."""
+    return re.sub(rf"^\[{re.escape(header)}\]\n(?:(?!\[|# -).*\n)*", "", text, count=1, flags=re.MULTILINE)
+
+
+def _set(key: str, value: str, table: str):
+    def edit(text):
+        start = text.index(f"[{table}]\n")
+        i = text.index(f"\n{key} = ", start) + 1
+        j = text.index("\n", i)
+        return text[:i] + (f"{key} = {value}" if value is not None else "") + text[j:]
+    return edit
+
+
+@pytest.mark.parametrize("edit, field", [
+    (_set("clock_hz", "-150_000_000", "target"), "[target] clock_hz"),
+    (_set("clock_hz", "nan", "target"), "[target] clock_hz"),
+    (_set("clock_hz", '"fast"', "target"), "[target] clock_hz"),
+    (_set("clock_hz", None, "target"), "[target] has no clock_hz"),
+    (_set("cycles", "[-1, 2]", "ops.f32_mac"), "[ops.f32_mac] cycles"),
+    (_set("cycles", "[3, 1]", "ops.f32_mul"), "[ops.f32_mul] cycles"),
+    (_set("cycles", "[1]", "ops.f32_add"), "[ops.f32_add] cycles"),
+    (_set("cycles", None, "ops.f32_abs"), "[ops.f32_abs] has no cycles"),
+    (lambda t: _drop_table(t, "ops.isr_entry_exit"), "missing [ops.isr_entry_exit]"),
+    (lambda t: _drop_table(t, "memory"), "missing [memory]"),
+    (_set("flash_fpu_speed_factor", "0", "memory"), "[memory] flash_fpu_speed_factor"),
+    (_set("flash_wait_states", "-5", "memory"), "[memory] flash_wait_states"),
+    (_set("published_cycles", "-84", "calibration.fpu_fir_32"), "[calibration.fpu_fir_32] published_cycles"),
+])
+def test_a_nonsense_cost_model_is_refused_naming_the_file_and_field(tmp_path, capsys, edit, field):
+    from annmpc.report.budget import load_target, target_path
+    text = target_path().read_text()
+    bad = tmp_path / "custom.toml"
+    bad.write_text(edit(text))
+    assert bad.read_text() != text
+    with pytest.raises(ConfigError) as e:
+        load_target(str(bad))
+    assert str(bad) in str(e.value) and field in str(e.value), e.value
+    out = tmp_path / "budget"
+    rc, err = _main(capsys, "budget", "--target", bad, "--firmware", tmp_path / "nowhere", "--out", out)
+    _one_line_error(rc, err, str(bad), field)
+    assert not out.exists()
+
+
+def test_the_shipped_cost_model_passes_its_checks():
+    from annmpc.report.budget import REQUIRED_OPS, load_target
+    t = load_target()
+    assert set(REQUIRED_OPS) <= set(t["ops"]) and t["target"]["clock_hz"] == 150e6
