@@ -176,6 +176,7 @@ def test_sweep_mismatch_needs_monte_carlo(tmp_path):
     out = tmp_path / "rows.json"
     for args, needles in ((["--mismatch-L", "0.2"], ("--monte-carlo N",)),
                           (["--mismatch-C", "0.1"], ("--monte-carlo N",)),
+                          (["--monte-carlo", "3"], ("--monte-carlo 3 draws", "--mismatch-L and/or --mismatch-C")),
                           (["--monte-carlo", "2", "--mismatch-L", "-0.2"], ("argument --mismatch-L", ">= 0"))):
         p = run_cli("sweep", "--conditions", cond, *args, "--out", out, check=False)
         _one_line_error(p, *needles)
@@ -200,3 +201,14 @@ def test_import_says_a_directory_is_a_directory(tmp_path, flag):
     p = run_cli("import", flag, tmp_path, "--out", out, check=False)
     _one_line_error(p, "is a directory")
     assert not out.exists()
+
+
+def test_bench_checks_its_arguments_before_running(tmp_path):
+    """`make bench` runs for minutes: a bad --out or --only is refused first."""
+    import subprocess
+    import sys
+    for args, needle in ((["--out", tmp_path], "is a directory"), (["--only", "bench_nothing"], "unknown benchmark")):
+        p = subprocess.run([sys.executable, "-m", "annmpc.bench", *map(str, args)], capture_output=True, text=True,
+                           timeout=120)
+        assert p.returncode == 2 and needle in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+        assert " ..." not in p.stderr              # no benchmark started

@@ -334,3 +334,26 @@ def test_the_shipped_cost_model_passes_its_checks():
     from annmpc.report.budget import REQUIRED_OPS, load_target
     t = load_target()
     assert set(REQUIRED_OPS) <= set(t["ops"]) and t["target"]["clock_hz"] == 150e6
+
+
+def test_build_caches_keep_the_recently_used(tmp_path):
+    """~/.cache/annmpc's compiled SIL builds: the newest N kept, older ones removed, except any
+    used within the last hour (a concurrent run may be loading it); other names never touched."""
+    import os
+
+    from annmpc.fileio import prune_build_dirs
+    now = 1_000_000.0
+    for i in range(6):
+        d = tmp_path / f"_annmpc_ctl_{i:016x}"
+        d.mkdir()
+        (d / "x.so").write_bytes(b"x")
+        age = 7200.0 if i < 4 else 60.0                  # 0..3 two hours old, 4, 5 a minute old
+        os.utime(d, (now - age - i, now - age - i))
+    (tmp_path / "mine").mkdir()
+    removed = prune_build_dirs(tmp_path, "_annmpc_ctl_*", keep_newest=2, now=now)
+    left = sorted(p.name for p in tmp_path.iterdir())
+    # the two newest (4, 5) kept; 0..3 beyond them and old enough: removed
+    assert sorted(p.name for p in removed) == [f"_annmpc_ctl_{i:016x}" for i in range(4)]
+    assert left == ["_annmpc_ctl_0000000000000004", "_annmpc_ctl_0000000000000005", "mine"]
+    # nothing is removed while everything beyond the newest was used within the hour
+    assert prune_build_dirs(tmp_path, "_annmpc_ctl_*", keep_newest=1, now=now) == []

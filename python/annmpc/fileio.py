@@ -260,6 +260,33 @@ def touch(path) -> None:
         os.utime(path)
 
 
+BUILD_CACHE_ENTRIES = 100        # compiled SIL builds kept per folder (~0.1 MB each)
+BUILD_CACHE_MIN_AGE_S = 3600.0   # an entry used within the last hour is never removed
+
+
+def prune_build_dirs(root, pattern: str, *, keep_newest: int = BUILD_CACHE_ENTRIES,
+                     min_age_s: float = BUILD_CACHE_MIN_AGE_S, now: float | None = None) -> list:
+    """Remove the subfolders of ``root`` matching ``pattern`` beyond the ``keep_newest`` most
+    recently used (folder mtime, see :func:`touch`), except those used within ``min_age_s``: a
+    concurrent run (a pytest worker, a second SIL) may be about to load one. For the content-keyed
+    build caches under ~/.cache/annmpc, which are rebuilt when missing. Returns the removed paths."""
+    import shutil
+    import time
+    now = time.time() if now is None else now
+    entries = []
+    for p in Path(root).glob(pattern):
+        with contextlib.suppress(OSError):
+            if p.is_dir():
+                entries.append((p.stat().st_mtime, str(p), p))
+    entries.sort(reverse=True)                                      # newest first
+    removed = []
+    for mtime, _name, p in entries[keep_newest:]:
+        if now - mtime >= min_age_s:
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+    return removed
+
+
 def prune_cache(cache, limit_bytes: float | None = None, keep=()) -> list:
     """Delete the least recently used cache entries (annmpc's own file patterns only) until the
     folder's entries total at most ``limit_bytes`` (default :func:`cache_limit_bytes`; 0: keep

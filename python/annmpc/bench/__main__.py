@@ -305,6 +305,17 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="build/bench.json")
     ap.add_argument("--only", help="comma-separated benchmark function names")
     a = ap.parse_args(argv)
+    from ..errors import ConfigError
+    from ..fileio import check_out_file
+    names = [fn.__name__ for fn in BENCHES]
+    try:
+        check_out_file(a.out, "--out")                     # before minutes of benchmarks
+        unknown = [n for n in (a.only.split(",") if a.only else []) if n not in names]
+        if unknown:
+            raise ConfigError(f"--only: unknown benchmark(s) {', '.join(unknown)} (choose from {', '.join(names)})")
+    except ConfigError as e:
+        print(f"python -m annmpc.bench: error: {e}", file=sys.stderr)
+        return 2
     results = {"annmpc_version": __version__, "python": platform.python_version(), "cpus": os.cpu_count(),
                "machine": platform.machine(), "results": {}}
     for fn in BENCHES:

@@ -85,6 +85,9 @@ def cmd_sweep(a) -> int:
     if (a.mismatch_L or a.mismatch_C) and not a.monte_carlo:
         raise UsageError("--mismatch-L and --mismatch-C are the spreads of the Monte-Carlo samples: they need "
                          "--monte-carlo N (N samples per condition)")
+    if a.monte_carlo and not (a.mismatch_L or a.mismatch_C):
+        raise UsageError(f"--monte-carlo {a.monte_carlo} draws the controller model's mismatch: give its spread, "
+                         "--mismatch-L and/or --mismatch-C (without one every sample is the nominal run)")
     conds = load_conditions_file(a.conditions)
     rng = np.random.default_rng(a.seed)
     tasks = []

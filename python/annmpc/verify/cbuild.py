@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import ConfigError
-from ..fileio import MANIFEST_SCHEMA
+from ..fileio import MANIFEST_SCHEMA, prune_build_dirs, touch
 
 DEFAULT_CFLAGS = ("-std=c99", "-O2")
 _LOADED: dict = {}
@@ -82,7 +82,9 @@ def build(directory, *, cflags=DEFAULT_CFLAGS, build_root=None, quiet=True) -> B
     out = root / modname
     out.mkdir(parents=True, exist_ok=True)
     so = next(out.glob(f"{modname}*.so"), None)
+    touch(out)                                  # the pruning below keeps the recently used
     if so is None:
+        prune_build_dirs(root, "_annmpc_ctl_*")
         ffi = cffi.FFI()
         ffi.cdef(_cdef(m))
         includes = "\n".join(f'#include "{c["header"]}"' for c in m["controllers"])

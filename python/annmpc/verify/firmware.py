@@ -164,8 +164,11 @@ class Firmware:
                    "controllers": entries,
                    "files": {f: hashlib.sha256(t.encode()).hexdigest() for f, t in sorted(files.items())}}
             d = _sil_gen_dir() / hashlib.sha256(json.dumps(man, sort_keys=True).encode()).hexdigest()[:16]
-            if not (d / "manifest.json").is_file():
-                from ..fileio import atomic_dir
+            from ..fileio import atomic_dir, prune_build_dirs, touch
+            if (d / "manifest.json").is_file():
+                touch(d)
+            else:
+                prune_build_dirs(d.parent, "[0-9a-f]" * 16)
                 with atomic_dir(d) as tmp:
                     for f, t in sorted(files.items()):
                         (tmp / f).write_text(t, encoding="utf-8")
