@@ -117,7 +117,7 @@ def test_without_onnx_a_one_line_error(imported, tmp_path):
 
 def test_bad_options_one_line_errors(imported, tmp_path):
     _d, mpath = imported
-    for args, msg in ((("--outputs", "logits,argmax"), "at most once, got logits,argmax"),
+    for args, msg in ((("--outputs", "logits,argmax"), "unknown output(s) argmax"),
                       (("--outputs", "decision,decision"), "at most once"),
                       (("--model", tmp_path / "none.json"), "not found")):
         kw = dict(zip(args[::2], args[1::2]))

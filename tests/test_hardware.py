@@ -149,9 +149,13 @@ def test_mismatched_use_is_refused(small_model, tmp_path):
     with pytest.raises(ConfigError, match="above the rated"):
         check_use(model, P.with_(Vref=250.0), computation_delay=True)
     check_use(model, P.with_(Vref=100.0), computation_delay=True)             # inside the envelope
+    cond = tmp_path / "c.json"                  # sweep applies decisions at once: refused
+    cond.write_text(json.dumps({"conditions": [{"name": "r", "load": {"kind": "resistive", "R": 10},
+                                                "t_end": 0.11}]}))
     for args in (["simulate", "--controller", "ann", "--model", path],
                  ["simulate", "--controller", "ann", "--model", path, "--computation-delay", "--L", "3m"],
-                 ["firmware", "--model", path, "--Ts", "25u", "--out", tmp_path / "x"]):
+                 ["firmware", "--model", path, "--Ts", "25u", "--out", tmp_path / "x"],
+                 ["sweep", "--controller", "ann", "--model", path, "--conditions", cond]):
         p = run_cli(*args, check=False)
         assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr, args
     assert not (tmp_path / "x").exists()

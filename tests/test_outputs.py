@@ -11,6 +11,7 @@ import pytest
 
 from annmpc.cli import main
 from annmpc.errors import ConfigError
+from annmpc.fileio import MANIFEST_SCHEMA
 from conftest import ROOT
 from gen_probe import random_model
 
@@ -108,6 +109,34 @@ def test_firmware_replaces_a_folder_it_generated_and_fills_an_empty_one(tmp_path
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "gen", "m1.json"]
 
 
+@pytest.mark.parametrize("args", [("firmware", "--model", "{model}", "--out", "{gen}/sub"),
+                                  ("selftest", "--firmware", "{gen}", "--targets", "host", "--out", "{gen}/st.json"),
+                                  ("budget", "--firmware", "{gen}", "--out", "{gen}"),
+                                  ("sil", "--firmware", "{gen}", "--plot", "{gen}/x/w.png")])
+def test_no_output_inside_a_generated_folder(tmp_path, capsys, model_file, args):
+    """An output inside a generated folder would make the next `annmpc firmware` there refuse it
+    (or delete the output): refused before the work, nothing written."""
+    gen = _generate(tmp_path / "gen")
+    before = _tree(tmp_path)
+    rc, err = _main(capsys, *(a.format(model=model_file, gen=gen) for a in args))
+    _one_line_error(rc, err, f"is inside the generated folder {gen}")
+    assert _tree(tmp_path) == before
+
+
+def test_a_linked_output_folder_keeps_its_link(tmp_path):
+    """--out through a symlink (generated/ linked into a CCS project) replaces the folder it
+    points to; the link stays a link."""
+    from annmpc.fileio import atomic_dir
+    real, link = tmp_path / "real", tmp_path / "link"
+    real.mkdir()
+    link.symlink_to(real, target_is_directory=True)
+    with atomic_dir(link) as tmp:
+        (tmp / "manifest.json").write_text(json.dumps({"schema": MANIFEST_SCHEMA, "generator": "annmpc",
+                                                       "files": {}}))
+    assert link.is_symlink() and (real / "manifest.json").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link", "real"]
+
+
 def test_every_whole_folder_writer_refuses_a_users_folder(tmp_path):
     """The last line of defence is atomic_dir itself: codegen (reproduce's C, SIL's regenerated MPC)
     refuses a folder of the user's even when no command checked it first."""
@@ -156,6 +185,9 @@ CONDS = '[[conditions]]\nname = "a"\nt_end = 0.11\nload = { kind = "resistive", 
     (("train", "--dataset", "{nowhere}", "--out", "{tmp}/m.json", "--plot", "{tmp}/c.txt"), ".png, .pdf, .svg"),
     (("dataset", "--conditions", "{conds}", "--workers", "1", "--out", "{tmp}/d.npz"), "d.json is a directory"),
     (("firmware", "--model", "{model}", "--out", "{file}/fw"), "{file} is a file, not a folder"),
+    (("firmware", "--out", "{tmp}/fw", "--cache", "{file}"), "--cache {file} is a file, not a folder"),
+    (("reproduce", "--cases", "S1", "--controllers", "mpc", "--workers", "1", "--cache", "{file}",
+      "--out", "{tmp}/r"), "--cache {file} is a file, not a folder"),
 ])
 def test_outputs_are_checked_before_the_work(tmp_path, capsys, model_file, args, needle):
     d, f, conds = tmp_path / "d", tmp_path / "afile", tmp_path / "c.toml"

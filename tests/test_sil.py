@@ -358,3 +358,13 @@ def test_sil_delay_applies_the_decision_of_k_at_k_plus_1(fw_options):
     assert lr.sim.applied[0] == 6 and np.array_equal(lr.sim.applied[1:], lr.u_c[:-1])
     lr, _ = _lockstep(fw_options, "annmpc_mpc_f32", "RL", 0.02)
     assert np.array_equal(lr.sim.applied, lr.u_c)
+
+
+@pytest.mark.parametrize("names", [["annmpc_ann_f32"], ["annmpc_ann_q16", "annmpc_mpc_q32"]])
+def test_progress_total_is_the_steps_run(fw, names):
+    """The progress bar's total is every plant step run_sil simulates: with the ANN alone its
+    expert needs a run of its own (it was left out: `make sil` showed 109 %)."""
+    case = cases.get_case("S1")
+    done = []
+    sil.run_sil(fw, [case], names, t_end=0.11, progress=done.append)
+    assert sum(done) == sil.total_steps(fw, [case], names, t_end=0.11)

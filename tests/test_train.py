@@ -292,3 +292,30 @@ def test_rotation_override_of_a_model_is_warned(tiny, tmp_path):
     assert "warning" not in run_cli(*base, "--rotation", "paper").stderr
     p = run_cli(*base, "--rotation", "positive")
     assert "--rotation positive overrides the rotation the network was trained on (paper)" in p.stderr
+
+
+def test_sweep_runs_an_ann_as_simulate_does(tiny, tmp_path):
+    """sweep --controller ann: the model's training rotation unless a condition states one (said
+    on stderr), a condition's load steps applied, a too-short t_end refused, not silently stretched."""
+    import json
+
+    from conftest import run_cli
+    path = tmp_path / "m.json"
+    train(tiny, TrainConfig(hidden=4, epochs=3)).model.save(path)
+
+    def sweep(*entries, check=True):
+        cond = tmp_path / "c.json"
+        cond.write_text(json.dumps({"conditions": list(entries)}))
+        return run_cli("sweep", "--conditions", cond, "--controller", "ann", "--model", path, "--workers", "1",
+                       "--json", check=check)
+    base = {"name": "r", "load": {"kind": "resistive", "R": 10}, "t_end": 0.11}
+    stepped = {**base, "name": "s", "steps": [{"t": 0.05, "load": {"kind": "open"}}]}
+    p = sweep(base, stepped)
+    rows = {r["condition"]: r for r in json.loads(p.stdout)["rows"]}
+    assert "warning" not in p.stderr and rows["r"]["thd_percent"] != rows["s"]["thd_percent"]
+    same = run_cli("simulate", "--controller", "ann", "--model", path, "--R", "10", "--t-end", "0.11", "--json")
+    assert json.loads(same.stdout)["thd_percent"] == rows["r"]["thd_percent"]        # the model's rotation
+    p = sweep({**base, "params": {"rotation": "positive"}})
+    assert "rotation positive is not the one the network was trained on (paper)" in p.stderr
+    p = sweep({**base, "t_end": 0.05}, check=False)
+    assert p.returncode == 2 and "shorter than the THD window" in p.stderr

@@ -38,6 +38,24 @@ def _creatable(folder: Path, name: str) -> None:
         raise ConfigError(f"{name}: {q} is a file, not a folder")
 
 
+def _inside_generated(path, name: str, *, include_self: bool) -> None:
+    """Refuse a user's output inside a folder annmpc generated (``path`` itself too, with
+    ``include_self``): the next `annmpc firmware` there would refuse the folder, or replace it and
+    delete the output."""
+    p = Path(os.path.abspath(path))
+    for q in ([p] if include_self else []) + list(p.parents):
+        m = q / "manifest.json"
+        if not m.is_file():
+            continue
+        try:
+            d = json.loads(m.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        if isinstance(d, dict) and d.get("schema") == MANIFEST_SCHEMA and d.get("generator") == "annmpc":
+            raise ConfigError(f"{name} is inside the generated folder {q}, which annmpc replaces as a whole: "
+                              "write it elsewhere")
+
+
 def check_out_file(path, flag: str = "", *, suffix: str | None = None) -> Path:
     """The path of a file to write, checked before the work that fills it starts: not a directory,
     its folder exists or can be made, and (with ``suffix``) its name ends in ``suffix``. ``flag``
@@ -49,6 +67,8 @@ def check_out_file(path, flag: str = "", *, suffix: str | None = None) -> Path:
     if p.is_dir():
         raise ConfigError(f"{name} is a directory")
     _creatable(p.parent, name)
+    if flag:                                    # a user's option (annmpc's own writers know where they write)
+        _inside_generated(p, name, include_self=False)
     return p
 
 
@@ -59,6 +79,8 @@ def check_out_dir(path, flag: str = "") -> Path:
     if os.path.lexists(p) and not p.is_dir():
         raise ConfigError(f"{name} is a file, not a folder")
     _creatable(p, name)
+    if flag:
+        _inside_generated(p, name, include_self=True)
     return p
 
 
@@ -83,6 +105,7 @@ def check_generated_dir(path, flag: str = "") -> Path:
     hand). Move them away or choose another folder."""
     p = Path(path)
     name = _name(path, flag)
+    _inside_generated(p, name, include_self=False)
     if not os.path.lexists(p):
         _creatable(p.parent, name)
         return p
@@ -168,6 +191,10 @@ def atomic_dir(target):
     """
     import tempfile
     target = Path(target)
+    if target.is_symlink():
+        # a link (e.g. generated/ linked into a CCS project): replace the folder it points to and
+        # keep the link; replacing the link itself would leave the project on the stale folder
+        target = Path(os.path.realpath(target))
     check_generated_dir(target)
     try:
         target.parent.mkdir(parents=True, exist_ok=True)

@@ -35,9 +35,10 @@ def cmd_firmware(a) -> int:
     from ..codegen.mpc_gen import declared_ranges
     from ..control.ann import check_use, load_model_file
     from ..control.mpc import MPCOptions
-    from ..fileio import check_generated_dir
+    from ..fileio import check_generated_dir, check_out_dir
     from ..verify.golden import generate_firmware
     check_generated_dir(a.out, "--out")           # never replace a folder of the user's, before any work
+    check_out_dir(a.cache, "--cache")
     params, _load, _case, _t = plant_from_args(a)
     try:                              # the fixed MPC's input ranges, explicit or the plant's defaults
         declared_ranges(params, a.v_range, a.i_range)

@@ -121,6 +121,7 @@ def cmd_train(a) -> int:
 
 # ---------------------------------------------------------------------------- registration
 _nonneg_float = si_value(lo=0.0, lo_open=False)
+_pos_float = si_value(lo=0.0)
 
 
 def register(sub) -> None:
@@ -170,9 +171,9 @@ def register(sub) -> None:
     n.add_argument("--epochs", type=int_in(0, 1_000_000), default=1000, help="maximum epochs (default 1000)")
     n.add_argument("--max-fail", type=int_in(1, 1_000_000), default=6, help="stop after this many validation failures (default 6)")
     n.add_argument("--min-grad", type=_nonneg_float, default=1e-6, help="stop below this gradient norm (default 1e-6)")
-    n.add_argument("--sigma", type=_nonneg_float, default=5e-5, help="SCG sigma (default 5e-5)")
+    n.add_argument("--sigma", type=_pos_float, default=5e-5, help="SCG sigma (default 5e-5)")
     n.add_argument("--lambda", dest="lambda_", type=_nonneg_float, default=5e-7, help="SCG lambda (default 5e-7)")
-    n.add_argument("--lr", type=_nonneg_float, help="learning rate of adam (default 0.01) or lbfgs (default 1)")
+    n.add_argument("--lr", type=_pos_float, help="learning rate of adam (default 0.01) or lbfgs (default 1)")
     n.add_argument("--batch-size", type=int_in(1, 16384), help="adam's minibatch size (default 512; an epoch is one shuffled pass)")
     n.add_argument("--precondition", choices=("whiten", "none"), default="whiten",
                    help="whiten (default): the optimiser works on PCA-whitened inputs, folded back into the "

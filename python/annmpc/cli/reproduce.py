@@ -2,6 +2,7 @@
 studies of controller-model mismatch), both on the sweep engine."""
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
@@ -31,8 +32,10 @@ def cmd_reproduce(a) -> int:
         raise UsageError(f"unknown controller(s) {', '.join(bad)} (choose from {', '.join(ALL_CONTROLLERS)})")
     if "ann_paper" in controllers and not a.paper_dataset:
         raise UsageError("controller ann_paper needs --paper-dataset DIR")
-    waveforms = parse_case_list(a.figures) if a.figures else []
+    waveforms = [c for c in (parse_case_list(a.figures) if a.figures else []) if c in cases]   # of the cases run
     check_outputs(Path(a.out), cases, controllers, waveforms)
+    from ..fileio import check_out_dir
+    check_out_dir(a.cache, "--cache")
     quiet = a.json
     models = {}
     cache = Path(a.cache)
@@ -88,7 +91,27 @@ def cmd_sweep(a) -> int:
     if a.monte_carlo and not (a.mismatch_L or a.mismatch_C):
         raise UsageError(f"--monte-carlo {a.monte_carlo} draws the controller model's mismatch: give its spread, "
                          "--mismatch-L and/or --mismatch-C (without one every sample is the nominal run)")
-    conds = load_conditions_file(a.conditions)
+    model = None
+    if a.controller == "ann":
+        from ..control.ann import check_use, load_model_file
+        if not Path(a.model).is_file():
+            raise UsageError(f"model {a.model} not found")
+        model, _sha = load_model_file(Path(a.model))
+        if model.computation_delay:
+            raise UsageError("the network was trained for a DSP that applies each decision one period late, and "
+                             "sweep applies them at once: use `annmpc simulate --computation-delay` or `annmpc sil`")
+    # an ANN runs with the rotation of its training data unless a condition's params say otherwise
+    conds = load_conditions_file(a.conditions, default_rotation=model.rotation if model is not None else None)
+    for c in conds:
+        window_end = 0.07 + 2.0 / c.params.f
+        if c.t_end < window_end - 1e-12:
+            raise UsageError(f"condition {c.name}: t_end = {c.t_end:g} s is shorter than the THD window "
+                             f"(0.07 s + 2 cycles = {window_end:g} s)")
+        if model is not None:
+            check_use(model, c.params, where=f"condition {c.name}")
+            if c.params.rotation != model.rotation:
+                print(f"warning: condition {c.name}: rotation {c.params.rotation} is not the one the network was "
+                      f"trained on ({model.rotation})", file=sys.stderr)
     rng = np.random.default_rng(a.seed)
     tasks = []
     for c in conds:
@@ -129,7 +152,7 @@ def register(sub) -> None:
     p.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS),
                    help=f"comma list from {', '.join(ALL_CONTROLLERS)} (default {','.join(DEFAULT_CONTROLLERS)})")
     p.add_argument("--paper-dataset", metavar="DIR", help="also train on the published data (controller ann_paper)")
-    p.add_argument("--figures", default="S1,S20,S33,S49", help="cases to draw waveforms of (default S1,S20,S33,S49)")
+    p.add_argument("--figures", default="S1,S20,S33,S49", help="cases to draw waveforms of, among those run (default S1,S20,S33,S49)")
     p.add_argument("--t-end", type=si_value("s", 0.11, 10.0, lo_open=False), default=0.14,
                    help="simulated time per case [s], in [0.11, 10] (the THD window ends at 0.11 s; default 0.14)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
@@ -147,11 +170,11 @@ def register(sub) -> None:
     s.add_argument("--controller", choices=("mpc", "ann"), default="mpc")
     s.add_argument("--model", help="model.json for --controller ann")
     s.add_argument("--monte-carlo", type=int_in(0, 100_000), default=0, metavar="N", help="N mismatch samples per condition")
-    s.add_argument("--mismatch-L", type=si_value(lo=0.0, lo_open=False), default=0.0,
+    s.add_argument("--mismatch-L", type=si_value(lo=0.0, hi=2.0, lo_open=False), default=0.0,
                    help="with --monte-carlo: log-normal sigma of the model's L / plant L")
-    s.add_argument("--mismatch-C", type=si_value(lo=0.0, lo_open=False), default=0.0,
+    s.add_argument("--mismatch-C", type=si_value(lo=0.0, hi=2.0, lo_open=False), default=0.0,
                    help="with --monte-carlo: log-normal sigma of the model's C / plant C")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int_in(0, 2**63 - 1), default=0, help="seed of the Monte-Carlo draws (default 0)")
     s.add_argument("--out", type=Path, help="write the rows as JSON")
     s.add_argument("--json", action="store_true")
     _add_engine_args(s)

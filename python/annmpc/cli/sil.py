@@ -126,14 +126,9 @@ def cmd_sil(a) -> int:
         raise ConfigError(f"no generated firmware in {fw_dir}: run `make firmware` first")
     read_manifest(fw_dir)                       # one-line error if it is stale or corrupt
     fw = Firmware(fw_dir, model_path=a.model)
-    delay = a.delay
-    if delay is None:
-        # the firmware's own case: a network trained for decisions applied one period late (the
-        # hardware profile) is verified with that delay, any other without it
-        delay = bool(fw.model.computation_delay)
-        if delay:
-            print("sil: --delay on: the network was trained for a DSP that applies each decision one period "
-                  "late (--no-delay to refuse)", file=sys.stderr)
+    # the firmware's own case by default: a network trained for decisions applied one period late
+    # (the hardware profile) is verified with that delay, any other without it
+    delay = bool(fw.model.computation_delay) if a.delay is None else a.delay
     realism = dataclasses.replace(realism, delay=delay)
     hardware = (fw.manifest.get("model") or {}).get("profile") == "hardware"
     if a.cases is not None and a.loads is not None:
@@ -153,7 +148,12 @@ def cmd_sil(a) -> int:
         raise UsageError("--model-L/--model-C apply to the MPC controllers only")
     if any(fw.entry(n)["kind"] == "ann" for n in names):
         _ = fw.model                            # fail now, not after the MPC runs, if it is missing
-    total = sil.total_steps(fw, cases, names, t_end=a.t_end, apply=a.apply, thd_windows=a.thd_windows)
+    sil.check_run(fw, cases, names, realism, t_end=a.t_end, thd_windows=a.thd_windows)   # every error first
+    if a.delay is None and delay:
+        print("sil: --delay on: the network was trained for a DSP that applies each decision one period "
+              "late (--no-delay to refuse)", file=sys.stderr)
+    total = sil.total_steps(fw, cases, names, t_end=a.t_end, apply=a.apply, thd_windows=a.thd_windows,
+                            realism=realism)
     link = None
     if a.pil:
         from ..verify.pil import PILBackend, PILLink

@@ -155,7 +155,7 @@ def register(sub) -> None:
     s.add_argument("--computation-delay", action="store_true",
                    help="apply each decision one period late, as a DSP does (pair with --delay-comp)")
     s.add_argument("--t-end", type=si_value("s"), help="simulated time [s] (default 0.14)")
-    s.add_argument("--thd-start", type=si_value("s"), default=0.07,
+    s.add_argument("--thd-start", type=si_value("s", lo=0.0, hi=10.0, lo_open=False), default=0.07,
                    help="start of the 2-cycle THD window [s] (default 0.07)")
     s.add_argument("--n-sub", type=int_in(1, 1000), help="plant substeps per Ts (default 10 linear, 20 rectifier)")
     s.add_argument("--json", action="store_true", help="print the results as JSON")

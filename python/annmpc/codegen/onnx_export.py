@@ -73,7 +73,9 @@ def resolve_outputs(outputs) -> tuple:
     others in the order given; one-line ConfigError on an unknown or repeated name."""
     outputs = tuple(outputs)
     bad = [o for o in outputs if o not in OUTPUTS]
-    if bad or len(set(outputs)) != len(outputs):
+    if bad:
+        raise ConfigError(f"--outputs: unknown output(s) {', '.join(bad)} (choose from {', '.join(OUTPUTS)})")
+    if len(set(outputs)) != len(outputs):
         raise ConfigError(f"--outputs lists each of {', '.join(OUTPUTS)} at most once, got {','.join(outputs)}")
     return ("logits",) + tuple(o for o in outputs if o != "logits")
 

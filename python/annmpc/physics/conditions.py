@@ -211,7 +211,7 @@ def _number(v, what: str, unit: str) -> float:
     raise ConfigError(f"{what} must be a number, got {v!r}")
 
 
-def condition_from_dict(d, where: str = "condition") -> Condition:
+def condition_from_dict(d, where: str = "condition", *, default_rotation: str | None = None) -> Condition:
     """Validate one entry {name, params: {SystemParams fields}, load: {kind, ...}, t_end} and
     optionally steps: [{t, load}, ...] (the load switched during the run).
 
@@ -235,7 +235,7 @@ def condition_from_dict(d, where: str = "condition") -> Condition:
     bad = sorted(set(params) - set(_PARAM_FIELDS))
     if bad:
         raise ConfigError(f"{where}: unknown plant parameter(s) {', '.join(bad)} (expected {', '.join(_PARAM_FIELDS)})")
-    kw = {}
+    kw = {} if default_rotation is None else {"rotation": default_rotation}   # when params leave it out
     try:
         for k, v in params.items():
             kw[k] = v if k == "rotation" else _number(v, f"params.{k}", RANGES[k][3])
@@ -270,7 +270,7 @@ def _load(load_d, what: str):
     return load_from_dict({k: (_number(v, f"{what}.{k}", units[k]) if k in units else v) for k, v in load_d.items()})
 
 
-def parse_conditions(obj, where: str = "conditions") -> list:
+def parse_conditions(obj, where: str = "conditions", *, default_rotation: str | None = None) -> list:
     """A list of entries, or {"conditions": [...]} / TOML ``[[conditions]]`` tables."""
     if isinstance(obj, dict):
         extra = sorted(set(obj) - {"conditions"})
@@ -282,7 +282,7 @@ def parse_conditions(obj, where: str = "conditions") -> list:
         raise ConfigError(f"{where}: 'conditions' must be a non-empty list")
     out, seen = [], set()
     for i, e in enumerate(obj, start=1):
-        c = condition_from_dict(e, f"{where}: condition {i}")
+        c = condition_from_dict(e, f"{where}: condition {i}", default_rotation=default_rotation)
         if c.name in seen:
             raise ConfigError(f"{where}: condition {i}: duplicate name {c.name!r}")
         seen.add(c.name)
@@ -290,8 +290,10 @@ def parse_conditions(obj, where: str = "conditions") -> list:
     return out
 
 
-def load_conditions_file(path) -> list:
-    """Read a TOML (``.toml``) or JSON condition list; see :func:`condition_from_dict`."""
+def load_conditions_file(path, *, default_rotation: str | None = None) -> list:
+    """Read a TOML (``.toml``) or JSON condition list; see :func:`condition_from_dict`.
+    ``default_rotation``: the rotation of the entries whose params do not give one (an ANN's
+    training rotation; default SystemParams')."""
     path = Path(path)
     raw = read_input(path, "condition file")
     if path.suffix.lower() == ".toml":
@@ -308,7 +310,7 @@ def load_conditions_file(path) -> list:
             raise ConfigError(f"{path} is not valid JSON ({msg})") from None
     else:
         raise ConfigError(f"condition file {path} must end in .toml or .json")
-    return parse_conditions(obj, str(path))
+    return parse_conditions(obj, str(path), default_rotation=default_rotation)
 
 
 def training_conditions(only: int = 70) -> list:

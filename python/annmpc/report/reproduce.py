@@ -286,7 +286,6 @@ def sweep_task(task: dict) -> dict:
     else:
         from ..control.ann import ANNController, load_model
         ctl = ANNController(load_model(task["model"]))
-    t_end = max(c.t_end, 0.11)
-    res = run(c.params, c.load, ctl, t_end)
+    res = run(c.params, c.load, ctl, c.t_end, load_steps=c.steps)
     return {"condition": c.name, "sample": task["sample"], "model_L_factor": task["model_L_factor"],
             "model_C_factor": task["model_C_factor"], **summary(res)}

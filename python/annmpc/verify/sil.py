@@ -68,6 +68,20 @@ def run_length(case: Condition, t_end: float | None, thd_windows: int | None, th
     return T, thd_windows or fit
 
 
+def check_run(fw: Firmware, cases: list, controllers: list, realism: Realism, *, t_end: float | None = None,
+              thd_windows: int | None = None, thd_start: float = 0.07) -> list:
+    """Every error of a SIL run before any of it runs (one-line ConfigErrors): each case's run
+    length, and the network's use on each case's plant with the realism's delay. Returns the
+    (T, windows) plan of each case."""
+    plan = [run_length(case, t_end, thd_windows, thd_start) for case in cases]
+    if any(fw.entry(n)["kind"] == "ann" for n in controllers):
+        from ..control.ann import check_use
+        for case in cases:
+            check_use(fw.model, case_params(fw, case, "ann"), computation_delay=realism.delay, delay_flag="--delay",
+                      where=f"case {case.name}")
+    return plan
+
+
 def run_sil(fw: Firmware, cases: list, controllers: list, *, t_end: float | None = None, apply: str = "c",
             realism: Realism = Realism(), thd_windows: int | None = None, thd_start: float = 0.07,
             progress=None, keep_sims: bool = False, backend=None) -> dict:
@@ -102,12 +116,7 @@ def run_sil(fw: Firmware, cases: list, controllers: list, *, t_end: float | None
             progress(256 if k % 256 == 255 else (k % 256) + 1)
 
     kinds = sorted({fw.entry(n)["kind"] for n in controllers})
-    plan = [run_length(case, t_end, thd_windows, thd_start) for case in cases]    # all errors first
-    if "ann" in kinds:
-        from ..control.ann import check_use
-        for case in cases:
-            check_use(fw.model, case_params(fw, case, "ann"), computation_delay=realism.delay, delay_flag="--delay",
-                      where=f"case {case.name}")
+    plan = check_run(fw, cases, controllers, realism, t_end=t_end, thd_windows=thd_windows, thd_start=thd_start)
     for case, (T, W) in zip(cases, plan):
         P = {kind: case_params(fw, case, kind) for kind in kinds}
         adc = realism.adc(case.params)
@@ -118,7 +127,7 @@ def run_sil(fw: Firmware, cases: list, controllers: list, *, t_end: float | None
             r = run(params, case.load, python_reference(fw, kind, params, L_, C_), T, measure=adc, **sim_args)
             base[kind] = (r, _thd_stats(_thd_windows(r, thd_start=thd_start, windows=W)))
         if "ann" in kinds:            # the network's expert on the same plant: what the network imitates
-            if "fsmpc" in kinds and P["fsmpc"] == P["ann"] and L_ is None and C_ is None:
+            if not _own_expert_run(fw, case, kinds, realism):
                 base["expert"] = base["fsmpc"]                   # that very run
             else:
                 r = run(P["ann"], case.load, python_reference(fw, "fsmpc", P["ann"]), T, measure=adc, **sim_args)
@@ -203,12 +212,24 @@ def acceptance(rows: list) -> dict:
     return out
 
 
+def _own_expert_run(fw: Firmware, case: Condition, kinds, realism: Realism) -> bool:
+    """Whether the ANN's expert needs a run of its own on ``case`` (run_sil reuses the FS-MPC
+    reference run when it is that very run: same plant, no model mismatch)."""
+    if "ann" not in kinds:
+        return False
+    return not ("fsmpc" in kinds and case_params(fw, case, "fsmpc") == case_params(fw, case, "ann")
+                and realism.model_L is None and realism.model_C is None)
+
+
 def total_steps(fw: Firmware, cases: list, controllers: list, *, t_end: float | None = None, apply: str = "c",
-                thd_windows: int | None = None, thd_start: float = 0.07) -> int:
-    """Plant steps :func:`run_sil` will simulate (for a progress bar)."""
-    kinds = len({fw.entry(n)["kind"] for n in controllers})
+                thd_windows: int | None = None, thd_start: float = 0.07, realism: Realism = Realism()) -> int:
+    """Plant steps :func:`run_sil` will simulate (for a progress bar): per case a reference run per
+    kind, the ANN's expert when it needs its own run, and each controller's lockstep (plus a closed
+    loop of the C when the Python decision drives the lockstep)."""
+    kinds = {fw.entry(n)["kind"] for n in controllers}
     tot = 0
     for c in cases:
         N = n_samples(c.params, run_length(c, t_end, thd_windows, thd_start)[0])
-        tot += N * (kinds + len(controllers) * (1 if apply == "c" else 2))
+        runs = len(kinds) + _own_expert_run(fw, c, kinds, realism) + len(controllers) * (1 if apply == "c" else 2)
+        tot += N * runs
     return tot
