@@ -120,6 +120,7 @@ def test_firmware_checks_the_reference_and_the_declared_ranges_before_any_work(t
                           (["--v-range", "0"], ("argument --v-range", "> 0 V", "'0'")),
                           (["--v-range", "nan"], ("argument --v-range",)),
                           (["--v-range", "20k"], ("|v| range 20000 V", "Q16", "--v-range")),
+                          (["--v-range", "10"], ("|v| range 10 V is below the longest inverter vector",)),
                           (["--Vdc", "30k", "--vref", "200"], ("|v| range 30000 V", "Q16")),
                           (["--margin", "0.2"], ("argument --margin", "[0.5, 100]")),
                           (["--margin", "lots"], ("argument --margin", "cannot read 'lots'"))):
@@ -132,12 +133,15 @@ def test_an_explicit_declared_range_is_never_replaced():
     from annmpc.codegen import mpc_gen
     from annmpc.control.mpc import MPCOptions
     P = SystemParams()
-    ctx = mpc_gen.fixed_context(P, MPCOptions(), "x", v_range=300.0, i_range=40.0)
-    assert (ctx["v_range"], ctx["i_range"]) == (300.0, 40.0)
+    ctx = mpc_gen.fixed_context(P, MPCOptions(), "x", v_range=400.0, i_range=40.0)
+    assert (ctx["v_range"], ctx["i_range"]) == (400.0, 40.0)
     assert mpc_gen.fixed_context(P, MPCOptions(), "x")["v_range"] == mpc_gen.default_ranges(P)[0]
     for kw in (dict(v_range=0.0), dict(i_range=-1.0), dict(i_range=float("inf"))):
         with pytest.raises(ValueError, match="declared"):
             mpc_gen.fixed_context(P, MPCOptions(), "x", **kw)
+    # below the longest inverter vector the MPC's own candidates saturate (agreement 19 % in SIL)
+    with pytest.raises(ValueError, match="below the longest inverter vector 2/3 Vdc = 333.333 V"):
+        mpc_gen.fixed_context(P, MPCOptions(), "x", v_range=300.0)
 
 
 @pytest.mark.parametrize("args, needles", [
@@ -177,7 +181,9 @@ def test_sweep_mismatch_needs_monte_carlo(tmp_path):
     for args, needles in ((["--mismatch-L", "0.2"], ("--monte-carlo N",)),
                           (["--mismatch-C", "0.1"], ("--monte-carlo N",)),
                           (["--monte-carlo", "3"], ("--monte-carlo 3 draws", "--mismatch-L and/or --mismatch-C")),
-                          (["--monte-carlo", "2", "--mismatch-L", "-0.2"], ("argument --mismatch-L", ">= 0"))):
+                          (["--monte-carlo", "2", "--mismatch-L", "-0.2"], ("argument --mismatch-L", "in [0, 2]")),
+                          (["--monte-carlo", "2", "--mismatch-L", "50"], ("argument --mismatch-L", "in [0, 2]")),
+                          (["--seed", "-1"], ("argument --seed",))):
         p = run_cli("sweep", "--conditions", cond, *args, "--out", out, check=False)
         _one_line_error(p, *needles)
     assert not out.exists()

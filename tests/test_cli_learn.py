@@ -111,6 +111,8 @@ def test_dataset_usage_errors(tmp_path, capsys, args, message):
     (("--optimizer", "sgd"), "invalid choice"),
     (("--epochs", "-3"), "epochs"),
     (("--batch-size", "64"), "--batch-size applies"),
+    (("--sigma", "0"), "argument --sigma: must be > 0"),
+    (("--optimizer", "adam", "--lr", "0"), "argument --lr: must be > 0"),
 ])
 def test_train_usage_errors(tmp_path, capsys, args, message):
     rc, _, err = _main(capsys, "train", "--dataset", tmp_path / "none.npz", *args)

@@ -45,7 +45,8 @@ def test_rectifier_fig10(tmp_path):
 @pytest.mark.parametrize("args", [("--L", "-1"), ("--Ts", "0"), ("--R", "nan"), ("--case", "S99"),
                                   ("--load", "rectifier"), ("--Ts", "abc"), ("--t-end", "0.05"),
                                   ("--controller", "ann"), ("--load", "open", "--R", "5"), ("--horizon", "4"),
-                                  ("--lambda-u", "-1"), ("--lambda-u", "lots")])
+                                  ("--lambda-u", "-1"), ("--lambda-u", "lots"), ("--thd-start", "-1"),
+                                  ("--thd-start", "nan")])
 def test_bad_input_one_line_exit_2(args, tmp_path):
     p = run_cli("simulate", *args, "--save", tmp_path / "x.npz", check=False)
     assert p.returncode == 2, p.stderr

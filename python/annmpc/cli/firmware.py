@@ -150,7 +150,7 @@ def register(sub) -> None:
     p.add_argument("--golden-steps", type=int_in(10, 4000), default=256,
                    help="self-test: golden input vectors per controller (default 256)")
     p.add_argument("--v-range", type=si_value("V", lo=0.0),
-                   help="fixed-point MPC: declared |v| range [V], > 0 (default Vdc)")
+                   help="fixed-point MPC: declared |v| range [V], at least 2/3 Vdc, the longest inverter vector (default Vdc)")
     p.add_argument("--i-range", type=si_value("A", lo=0.0),
                    help="fixed-point MPC: declared |i| range [A], > 0 (default 4 Vdc sqrt(C/L))")
     add_plant_args(p)

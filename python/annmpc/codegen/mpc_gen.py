@@ -44,6 +44,10 @@ def declared_ranges(p: SystemParams, v_range=None, i_range=None) -> tuple:
             raise ValueError(f"the declared {what} range {r:g} {unit} is too large for Q16 inputs "
                              f"(|x| must stay below {2 ** (30 - INPUT_Q)})")
         out.append(r)
+    if out[0] < 2 * p.Vdc / 3 * (1 - 1e-12):
+        # the candidate vectors themselves (2/3 Vdc long) would saturate: every prediction wrong
+        raise ValueError(f"the declared |v| range {out[0]:g} V is below the longest inverter vector "
+                         f"2/3 Vdc = {2 * p.Vdc / 3:g} V")
     return tuple(out)
 
 

@@ -119,8 +119,12 @@ class Firmware:
                 ctx = mpc_gen.float_context(p, self.mpc_options, name, model_L=model_L, model_C=model_C)
             else:
                 vr, ir = self._ranges()
-                ctx = mpc_gen.fixed_context(p, self.mpc_options, name, v_range=vr, i_range=ir,
-                                            model_L=model_L, model_C=model_C)
+                try:
+                    ctx = mpc_gen.fixed_context(p, self.mpc_options, name, v_range=vr, i_range=ir,
+                                                model_L=model_L, model_C=model_C)
+                except ValueError as err:     # the firmware's declared ranges do not fit this plant
+                    raise ConfigError(f"{name} on the plant Vdc = {p.Vdc:g} V: {err} (the firmware's --v-range "
+                                      "/ --i-range)") from None
         ctx = self._decorate(ctx)
         if e["kind"] == "ann" or (params is None and model_L is None and model_C is None):
             from ..codegen.firmware import _json_safe_ctx
