@@ -62,10 +62,10 @@ def check_out_file(path, flag: str = "", *, suffix: str | None = None) -> Path:
     (``--out``) names the option in the one-line :class:`ConfigError`."""
     p = Path(path)
     name = _name(path, flag)
-    if suffix is not None and p.suffix.lower() != suffix:
-        raise ConfigError(f"{name}: the file name must end in {suffix}")
     if p.is_dir():
         raise ConfigError(f"{name} is a directory")
+    if suffix is not None and p.suffix.lower() != suffix:
+        raise ConfigError(f"{name}: the file name must end in {suffix}")
     _creatable(p.parent, name)
     if flag:                                    # a user's option (annmpc's own writers know where they write)
         _inside_generated(p, name, include_self=False)

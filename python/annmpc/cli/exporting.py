@@ -11,7 +11,7 @@ def cmd_export(a) -> int:
     from ..codegen import onnx_export as ox
     from ..control.ann import load_model_file
     from ..fileio import check_out_file, write_bytes
-    check_out_file(a.onnx, "--onnx")
+    check_out_file(a.onnx, "--onnx", suffix=".onnx")
     outputs = ox.resolve_outputs(comma_list(a.outputs))
     mpath = Path(a.model)
     if not mpath.is_file():

@@ -80,7 +80,7 @@ def cmd_sweep(a) -> int:
     from ..physics.conditions import load_conditions_file
     from ..report.sweep import run_tasks
     if a.out:
-        check_out_file(a.out, "--out")
+        check_out_file(a.out, "--out", suffix=".json")
     if a.controller == "ann" and not a.model:
         raise UsageError("--controller ann needs --model model.json")
     if (a.mismatch_L or a.mismatch_C) and a.controller != "mpc":

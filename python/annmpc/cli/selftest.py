@@ -48,7 +48,7 @@ def cmd_selftest(a) -> int:
     from ..verify.toolchain import MeasureError
     targets = _targets(a.targets)
     if a.out:
-        check_out_file(a.out, "--out")
+        check_out_file(a.out, "--out", suffix=".json")
     check_pil_link_args(a)
     if "pil" in targets and not a.port:
         raise UsageError("--targets pil needs --port PORT")

@@ -24,7 +24,7 @@ def cmd_simulate(a) -> int:
     from ..fileio import check_out_file, check_plot
     from ..physics import simulate as sim
     if a.save:
-        check_out_file(a.save, "--save")
+        check_out_file(a.save, "--save", suffix=".npz")
     if a.plot:
         check_plot(a.plot)
     controller, default_rotation, ctrl_info = _make_controller(a)
