@@ -218,3 +218,12 @@ def test_bench_checks_its_arguments_before_running(tmp_path):
                            timeout=120)
         assert p.returncode == 2 and needle in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
         assert " ..." not in p.stderr              # no benchmark started
+
+
+def test_an_unknown_option_is_named_before_a_missing_required_one():
+    """argparse checks required options first: `verify-expert --bogus` said --paper-dataset was
+    missing; the unknown option is the user's real mistake. Abbreviations still work."""
+    p = run_cli("verify-expert", "--bogus", check=False)
+    _one_line_error(p, "annmpc verify-expert: error: unrecognized arguments: --bogus")
+    p = run_cli("simulate", "--contr", "mpc", "--t-end", "0.11", "--json")
+    assert p.returncode == 0

@@ -7,6 +7,7 @@ import argparse
 import json
 import math
 import re
+import sys
 from pathlib import Path
 
 from ..errors import ConfigError
@@ -47,10 +48,33 @@ class CommandParser(Parser):
     parser, whose error names ``annmpc`` and its help: this one names the subcommand."""
 
     def parse_known_args(self, args=None, namespace=None):
+        args = sys.argv[1:] if args is None else list(args)
+        unknown = self._unknown_options(args)   # before argparse's "required" check, which hides them
+        if unknown:
+            self.error(f"unrecognized arguments: {' '.join(unknown)}")
         ns, extras = super().parse_known_args(args, namespace)
         if extras:
             self.error(f"unrecognized arguments: {' '.join(extras)}")
         return ns, extras
+
+    def _unknown_options(self, args) -> list:
+        """The option-like tokens no option of this parser takes (argparse's rules: an exact name,
+        a unique-prefix abbreviation of a long one, a short one with its value attached)."""
+        known = self._option_string_actions
+        longs = [o for o in known if o.startswith("--")]
+        out = []
+        for tok in args:
+            if tok == "--":
+                break
+            if not tok.startswith("-") or tok == "-" or self._negative_number_matcher.match(tok):
+                continue
+            name = tok.split("=", 1)[0]
+            if name in known or (name[:2] in known and not name.startswith("--")):
+                continue
+            if name.startswith("--") and self.allow_abbrev and sum(o.startswith(name) for o in longs) == 1:
+                continue
+            out.append(tok)
+        return out
 
 
 def si_value(unit: str = "", lo: float | None = None, hi: float = math.inf, *, lo_open: bool = True):
@@ -147,7 +171,6 @@ def plant_from_args(a, *, default_rotation: str | None = None):
     if "rotation" not in over and default_rotation:
         over["rotation"] = default_rotation
     elif default_rotation and over["rotation"] != default_rotation:
-        import sys
         print(f"warning: --rotation {over['rotation']} overrides the rotation the network was trained on "
               f"({default_rotation}): its inputs see a reference turning the other way", file=sys.stderr)
     params = SystemParams(**{**base.to_dict(), **over})
