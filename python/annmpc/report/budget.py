@@ -445,7 +445,7 @@ def hidden_size_limit(ctx: dict, target: dict, h_max: int = HIDDEN_SCAN) -> dict
             or any("rows_stored" not in L for L in layers)):
         return None
     fraction = goal_fraction(ctx)
-    limit = fraction * GOAL_PERIOD_US * 1e-6 * float(target["target"]["clock_hz"])
+    limit = goal_cycles(fraction, float(target["target"]["clock_hz"]))
     n = int(layers[0]["rows"])
     h_max = max(h_max, n + 2)
     worst = {}
