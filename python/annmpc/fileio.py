@@ -38,20 +38,24 @@ def _creatable(folder: Path, name: str) -> None:
         raise ConfigError(f"{name}: {q} is a file, not a folder")
 
 
+def _annmpc_manifest(folder: Path) -> dict | None:
+    """The manifest of a folder annmpc generated (schema :data:`MANIFEST_SCHEMA`, generator
+    "annmpc"), or None: no manifest.json, an unreadable one, or someone else's."""
+    try:
+        m = json.loads((Path(folder) / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    ok = isinstance(m, dict) and m.get("schema") == MANIFEST_SCHEMA and m.get("generator") == "annmpc"
+    return m if ok else None
+
+
 def _inside_generated(path, name: str, *, include_self: bool) -> None:
     """Refuse a user's output inside a folder annmpc generated (``path`` itself too, with
     ``include_self``): the next `annmpc firmware` there would refuse the folder, or replace it and
     delete the output."""
     p = Path(os.path.abspath(path))
     for q in ([p] if include_self else []) + list(p.parents):
-        m = q / "manifest.json"
-        if not m.is_file():
-            continue
-        try:
-            d = json.loads(m.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            continue
-        if isinstance(d, dict) and d.get("schema") == MANIFEST_SCHEMA and d.get("generator") == "annmpc":
+        if _annmpc_manifest(q) is not None:
             raise ConfigError(f"{name} is inside the generated folder {q}, which annmpc replaces as a whole: "
                               "write it elsewhere")
 
@@ -115,12 +119,8 @@ def check_generated_dir(path, flag: str = "") -> Path:
     if not entries:
         return p
     refuse = f"{name} is not empty and"
-    try:
-        m = json.loads((p / "manifest.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        m = None
-    if not (isinstance(m, dict) and m.get("schema") == MANIFEST_SCHEMA and m.get("generator") == "annmpc"
-            and isinstance(m.get("files"), dict)):
+    m = _annmpc_manifest(p)
+    if m is None or not isinstance(m.get("files"), dict):
         raise ConfigError(f"{refuse} not a folder annmpc generated (no annmpc manifest.json): replacing it "
                           f"would delete its contents; choose a new or empty folder")
     files = m["files"]
@@ -297,7 +297,6 @@ def prune_build_dirs(root, pattern: str, *, keep_newest: int = BUILD_CACHE_ENTRI
     recently used (folder mtime, see :func:`touch`), except those used within ``min_age_s``: a
     concurrent run (a pytest worker, a second SIL) may be about to load one. For the content-keyed
     build caches under ~/.cache/annmpc, which are rebuilt when missing. Returns the removed paths."""
-    import shutil
     import time
     now = time.time() if now is None else now
     entries = []

@@ -6,7 +6,7 @@ from dataclasses import MISSING, asdict, dataclass, field, fields
 from typing import ClassVar, Union
 
 from ..errors import ConfigError
-from .units import check_range, fmt_si
+from .units import check_ranges, fmt_si
 
 
 class _Checked:
@@ -15,8 +15,7 @@ class _Checked:
     RANGES: ClassVar[dict] = {}
 
     def __post_init__(self) -> None:
-        for name, (lo, hi, lo_open, unit) in self.RANGES.items():
-            check_range(name, getattr(self, name), lo, hi, lo_open=lo_open, unit=unit)
+        check_ranges(self, self.RANGES)
 
 
 @dataclass(frozen=True)

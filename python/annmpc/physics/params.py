@@ -9,7 +9,7 @@ import math
 from dataclasses import asdict, dataclass, replace
 
 from ..errors import ConfigError
-from .units import check_range
+from .units import check_ranges
 
 ROTATIONS = ("positive", "paper")
 """Reference rotation. ``positive``: vref = Vref*exp(+j w t) (alpha = cos, beta = sin).
@@ -48,8 +48,7 @@ class SystemParams:
     R_f: float = 0.0            # filter inductor series resistance [ohm] (0 = ideal, as in the paper)
 
     def __post_init__(self) -> None:
-        for name, (lo, hi, lo_open, unit) in RANGES.items():
-            check_range(name, getattr(self, name), lo, hi, lo_open=lo_open, unit=unit)
+        check_ranges(self, RANGES)
         if self.rotation not in ROTATIONS:
             raise ConfigError(f"rotation must be one of {', '.join(ROTATIONS)}, got {self.rotation!r}")
         if self.Ts * self.f > 0.05:

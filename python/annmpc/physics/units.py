@@ -26,6 +26,13 @@ def check_range(name: str, value: float, lo: float, hi: float, *, lo_open: bool 
     return v
 
 
+def check_ranges(obj, ranges: dict) -> None:
+    """Every field of ``obj`` named in ``ranges`` (name -> (lo, hi, lo_open, unit)) through
+    :func:`check_range`: the parameter tables of SystemParams and of the load specs."""
+    for name, (lo, hi, lo_open, unit) in ranges.items():
+        check_range(name, getattr(obj, name), lo, hi, lo_open=lo_open, unit=unit)
+
+
 def _show(v: float, unit: str) -> str:
     """A value with its unit for a message: SI-prefixed when there is a unit (25 us, 2 mH)."""
     return fmt_si(v, unit) if unit else f"{v:g}"
