@@ -174,7 +174,12 @@ def test_hardware_options_are_checked_before_any_work(tmp_path):
                       (["--max-fail", "30"], "apply to --profile hardware"),
                       (["--profile", "hardware", "--max-fail", "0"], "--max-fail"),
                       (["--profile", "hardware", "--horizon", "4"], "--horizon"),
-                      (["--profile", "hardware", "--rated-R", "-1"], "--rated-R")):
+                      (["--profile", "hardware", "--rated-R", "-1"], "--rated-R"),
+                      # options that shape the trained network contradict --model (they were ignored)
+                      (["--profile", "hardware", "--model", "m.json", "--max-fail", "30"], "--max-fail shapes"),
+                      (["--model", "m.json", "--hidden", "12"], "--hidden shapes"),
+                      (["--profile", "hardware", "--model", "m.json", "--hidden", "9", "--dagger-rounds", "2"],
+                       "--hidden, --dagger-rounds shape")):
         p = run_cli("firmware", *args, "--cache", cache, "--out", tmp_path / "fw", check=False)
         assert p.returncode == 2 and msg in p.stderr and len(p.stderr.strip().splitlines()) == 1, (args, p.stderr)
     assert not cache.exists()

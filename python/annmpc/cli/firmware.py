@@ -49,6 +49,14 @@ def cmd_firmware(a) -> int:
     if a.profile == "paper" and (a.rated_R is not None or a.dagger_rounds is not None or a.features is not None
                                  or a.max_fail is not None):
         raise UsageError("--rated-R, --dagger-rounds, --max-fail and --features apply to --profile hardware")
+    if a.model:
+        given = [flag for flag, v in (("--hidden", a.hidden), ("--rated-R", a.rated_R),
+                                      ("--dagger-rounds", a.dagger_rounds), ("--max-fail", a.max_fail),
+                                      ("--features", a.features)) if v is not None]
+        if given:
+            raise UsageError(f"{', '.join(given)} {'shapes' if len(given) == 1 else 'shape'} the network trained "
+                             f"here; with --model the network is {a.model} as trained: drop "
+                             f"{'it' if len(given) == 1 else 'them'} or --model")
     spec = _hardware_spec(a, params) if a.profile == "hardware" and not a.model else None
     quiet = a.json
     ds = None
