@@ -200,3 +200,18 @@ def test_default_hidden_units_follow_the_horizon():
     for h in (1, 2, 3):
         assert hardware_spec_from(P, horizon=h, hidden=None).hidden == DEFAULT_HIDDEN[h]
     assert hardware_spec_from(P, horizon=3, hidden=5).hidden == 5
+
+
+def test_cached_hardware_inputs_are_the_networks_features_of_its_dataset(tmp_path):
+    # what `annmpc firmware --profile hardware` measures the tanh tables' decision agreement on
+    from annmpc.learn import pipeline
+    from annmpc.learn.dataset import Dataset
+    spec = HardwareSpec(P, horizon=3)
+    assert pipeline.cached_hardware_inputs(tmp_path, spec) is None           # nothing cached: no figure
+    full = FEATURE_SETS["full"]
+    X = np.arange(5.0 * len(full)).reshape(5, len(full))
+    Dataset(X, np.zeros(5, np.int64), np.zeros(5, np.int32), np.arange(5) * P.Ts, envelope(spec)[:1], full,
+            "annmpc-hardware", {}).save(pipeline._hardware_paths(tmp_path, spec)[1])
+    got = pipeline.cached_hardware_inputs(tmp_path, spec)
+    assert len(spec.feature_names) == 13 < len(full)
+    np.testing.assert_array_equal(got, X[:, [full.index(f) for f in spec.feature_names]])

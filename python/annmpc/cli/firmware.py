@@ -59,15 +59,17 @@ def cmd_firmware(a) -> int:
                              f"{'it' if len(given) == 1 else 'them'} or --model")
     spec = _hardware_spec(a, params) if a.profile == "hardware" and not a.model else None
     quiet = a.json
-    ds = None
+    X_train = None                    # the training inputs, where the tanh tables' agreement is measured
     if a.model:
         mpath = Path(a.model)
     elif spec is not None:
-        from ..learn.pipeline import ensure_hardware_model
+        from ..learn.pipeline import cached_hardware_inputs, ensure_hardware_model
         mpath, _report = ensure_hardware_model(Path(a.cache), spec, quiet=quiet)
+        X_train = cached_hardware_inputs(Path(a.cache), spec)
     else:
         from ..learn.pipeline import ensure_model
         mpath, ds = ensure_model(Path(a.cache), 70, hidden=a.hidden or 15, seed=a.seed, quiet=quiet)
+        X_train = ds.X
     model, sha = load_model_file(mpath)
     check_use(model, params, where=str(mpath))
     if a.profile == "hardware" and model.profile != "hardware":
@@ -77,10 +79,10 @@ def cmd_firmware(a) -> int:
         # the firmware's FS-MPC is the network's own expert
         mpc = MPCOptions.from_dict({"delay_comp": True, **(model.expert or {})})
     extra = {"model_file": str(mpath)}
-    if ds is not None and ds.X.shape[1] == model.inputs:
-        extra["tanh_table_decision_agreement"] = tanh_agreement(model, ds.X)
+    if X_train is not None and X_train.shape[1] == model.inputs:
+        extra["tanh_table_decision_agreement"] = tanh_agreement(model, X_train)
         if a.fixed_tanh == "direct":
-            extra["fixed_tanh_decision_agreement"] = tanh_agreement(model, ds.X, "direct")
+            extra["fixed_tanh_decision_agreement"] = tanh_agreement(model, X_train, "direct")
     if a.margin is None:
         # a hardware network's envelope is its plant's whole operating range (start-ups and load
         # steps included): 50 % headroom; measured at h3, q16 vs float 99.4 % instead of 98.9 %

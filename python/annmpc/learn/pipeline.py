@@ -126,6 +126,23 @@ def hardware_keys(spec) -> tuple:
     return _key(d), _key(m)
 
 
+def _hardware_paths(cache: Path, spec) -> tuple:
+    """(model path, dataset path) of a hardware spec in the cache."""
+    dkey, mkey = hardware_keys(spec)
+    return (Path(cache) / f"hardware-h{spec.horizon}-{mkey}.json",
+            Path(cache) / f"hardware-h{spec.horizon}-dataset-{dkey}.npz")
+
+
+def cached_hardware_inputs(cache: Path, spec):
+    """The network inputs (N, n_inputs) of the expert's trajectories ``spec``'s network was
+    trained on (its cached dataset, DAgger rows not included), or None when the cache no longer
+    holds that dataset."""
+    from ..fileio import read_cached
+    from .dataset import load_dataset
+    ds = read_cached(_hardware_paths(cache, spec)[1], load_dataset)
+    return None if ds is None else ds.select(spec.feature_names).X
+
+
 def ensure_hardware_model(cache: Path, spec, *, quiet: bool = False, workers: int = 2):
     """The hardware profile's network for ``spec`` (learn.hardware): expert data and model cached
     by content key; returns (model path, report): the training report, or {"cached": True} (the
@@ -135,10 +152,8 @@ def ensure_hardware_model(cache: Path, spec, *, quiet: bool = False, workers: in
     from .dataset import load_dataset
     from .hardware import envelope, expert_dataset, train_hardware
     cache_limit_bytes()                          # a bad ANNMPC_CACHE_MB fails before any work
-    dkey, mkey = hardware_keys(spec)
     cache = Path(cache)
-    mpath = cache / f"hardware-h{spec.horizon}-{mkey}.json"
-    dpath = cache / f"hardware-h{spec.horizon}-dataset-{dkey}.npz"
+    mpath, dpath = _hardware_paths(cache, spec)
     if read_cached(mpath, load_model) is not None:
         log(f"model: cached {mpath}", quiet)
         _used(cache, mpath, quiet=quiet)
