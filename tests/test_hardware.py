@@ -70,6 +70,8 @@ def test_cache_keys_follow_what_the_network_depends_on():
     assert d == d0 and m != m0
     d, m = hardware_keys(HardwareSpec(P, max_fail=30))
     assert d == d0 and m != m0
+    d, m = hardware_keys(HardwareSpec(P, epochs=4000))
+    assert d == d0 and m != m0
 
 
 def test_cache_keys_follow_the_code(monkeypatch, tmp_path):
@@ -173,6 +175,8 @@ def test_hardware_options_are_checked_before_any_work(tmp_path):
                       (["--rated-R", "5"], "apply to --profile hardware"),
                       (["--max-fail", "30"], "apply to --profile hardware"),
                       (["--profile", "hardware", "--max-fail", "0"], "--max-fail"),
+                      (["--epochs", "4000"], "apply to --profile hardware"),
+                      (["--profile", "hardware", "--epochs", "0"], "--epochs"),
                       (["--profile", "hardware", "--horizon", "4"], "--horizon"),
                       (["--profile", "hardware", "--rated-R", "-1"], "--rated-R"),
                       # options that shape the trained network contradict --model (they were ignored)
@@ -215,3 +219,24 @@ def test_cached_hardware_inputs_are_the_networks_features_of_its_dataset(tmp_pat
     got = pipeline.cached_hardware_inputs(tmp_path, spec)
     assert len(spec.feature_names) == 13 < len(full)
     np.testing.assert_array_equal(got, X[:, [full.index(f) for f in spec.feature_names]])
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_training_options_reach_the_trainer(monkeypatch):
+    # --hidden, --seed, --max-fail and --epochs of the hardware profile are what SCG runs with
+    from annmpc.learn import train as T
+    from annmpc.learn.hardware import expert_dataset
+    seen = []
+
+    def fake(ds, cfg, **_k):
+        seen.append(cfg)
+        raise _Stop
+    spec = HardwareSpec(P, small=True, t_run=0.04, hidden=5, seed=3, max_fail=30, epochs=4000, dagger_rounds=0)
+    ds = expert_dataset(spec, workers=1)
+    monkeypatch.setattr(T, "train", fake)
+    with pytest.raises(_Stop):
+        train_hardware(spec, dataset=ds, workers=1)
+    assert [(c.hidden, c.seed, c.max_fail, c.epochs, c.optimizer) for c in seen] == [(5, 3, 30, 4000, "scg")]

@@ -29,7 +29,7 @@ def _hardware_spec(a, params):
         raise UsageError("--delay-comp is implied by --profile hardware (its expert is delay-compensated)")
     return hardware_spec_from(params, horizon=a.horizon, lambda_u=a.lambda_u, rated_R=a.rated_R, hidden=a.hidden,
                               dagger_rounds=a.dagger_rounds, seed=a.seed, features=a.features,
-                              max_fail=a.max_fail)
+                              max_fail=a.max_fail, epochs=a.epochs)
 
 
 def cmd_firmware(a) -> int:
@@ -47,12 +47,12 @@ def cmd_firmware(a) -> int:
     except ValueError as e:
         raise UsageError(f"fixed-point MPC: {e}: set --v-range / --i-range") from None
     if a.profile == "paper" and (a.rated_R is not None or a.dagger_rounds is not None or a.features is not None
-                                 or a.max_fail is not None):
-        raise UsageError("--rated-R, --dagger-rounds, --max-fail and --features apply to --profile hardware")
+                                 or a.max_fail is not None or a.epochs is not None):
+        raise UsageError("--rated-R, --dagger-rounds, --max-fail, --epochs and --features apply to --profile hardware")
     if a.model:
         given = [flag for flag, v in (("--hidden", a.hidden), ("--rated-R", a.rated_R),
                                       ("--dagger-rounds", a.dagger_rounds), ("--max-fail", a.max_fail),
-                                      ("--features", a.features)) if v is not None]
+                                      ("--epochs", a.epochs), ("--features", a.features)) if v is not None]
         if given:
             raise UsageError(f"{', '.join(given)} {'shapes' if len(given) == 1 else 'shape'} the network trained "
                              f"here; with --model the network is {a.model} as trained: drop "
@@ -154,6 +154,9 @@ def register(sub) -> None:
     p.add_argument("--max-fail", type=int_in(1, 1000),
                    help="hardware profile: stop training after this many validation failures in a row "
                         "(default 6, MATLAB's; more patience helps small networks at horizon 3)")
+    p.add_argument("--epochs", type=int_in(1, 100_000),
+                   help="hardware profile: the most SCG epochs of each training (default 1000, MATLAB's; with "
+                        "--max-fail 30 or more, small horizon-3 networks keep improving past it)")
     p.add_argument("--features", choices=("expert", "full"),
                    help="hardware profile: network inputs, expert (default: what the expert's decision depends "
                         "on, 13 inputs) or full (the 8 measurements, the previous 8, the applied vector: 19)")

@@ -68,6 +68,10 @@ DEFAULT_DAGGER_ROUNDS = 1
 # Vdc 510 Vref 220: 0.9690. Not the default: it is not above the 0.97 goal on every seed and plant
 # (24 units with 6 is: see DEFAULT_HIDDEN).
 DEFAULT_MAX_FAIL = 6
+# The most SCG epochs of one training (MATLAB's trainscg default). With patience 30 or more, small
+# h3 networks still improve past it (expert data only, 4,000 epochs: 12 units 0.9785 where 1,000
+# gave 0.9775; second plant, patience 300: 14 units 0.9799, 16 units 0.9796), at 2.5-3 min a training.
+DEFAULT_EPOCHS = 1000
 RUN_T = 0.1                     # s per envelope run (5 cycles at 50 Hz: start-up and steady state)
 
 
@@ -82,6 +86,7 @@ class HardwareSpec:
     dagger_rounds: int = DEFAULT_DAGGER_ROUNDS
     seed: int = 0
     max_fail: int = DEFAULT_MAX_FAIL     # early stopping: validation failures in a row
+    epochs: int = DEFAULT_EPOCHS         # the most SCG epochs of one training
     t_run: float = RUN_T
     small: bool = False                  # a reduced envelope (tests, quick looks)
     features: str = DEFAULT_FEATURES     # a key of FEATURE_SETS
@@ -101,6 +106,8 @@ class HardwareSpec:
             raise ConfigError(f"--dagger-rounds must be 0..10, got {self.dagger_rounds!r}")
         if not (isinstance(self.max_fail, int) and 1 <= self.max_fail <= 1000):
             raise ConfigError(f"--max-fail must be 1..1000, got {self.max_fail!r}")
+        if not (isinstance(self.epochs, int) and 1 <= self.epochs <= 100_000):
+            raise ConfigError(f"--epochs must be 1..100000, got {self.epochs!r}")
         if not 0.04 <= self.t_run <= 2.0:
             raise ConfigError(f"envelope runs must last 0.04..2 s, got {self.t_run!r}")
         if self.features not in FEATURE_SETS:
@@ -124,7 +131,7 @@ class HardwareSpec:
     def dataset_key(self) -> dict:
         """What the expert's data depends on (not the network size, seed or DAgger)."""
         d = self.to_dict()
-        for k in ("hidden", "dagger_rounds", "seed", "features", "max_fail"):
+        for k in ("hidden", "dagger_rounds", "seed", "features", "max_fail", "epochs"):
             d.pop(k)
         return d
 
@@ -233,7 +240,7 @@ def train_hardware(spec: HardwareSpec, *, workers: int = 2, progress: bool = Fal
         dataset_s = time.perf_counter() - t0
     expert_ds = dataset.select(spec.feature_names)
     tr_c, va_c, te_c = split_conditions(len(conds), spec.seed)
-    cfg = TrainConfig(hidden=spec.hidden, seed=spec.seed, max_fail=spec.max_fail)
+    cfg = TrainConfig(hidden=spec.hidden, seed=spec.seed, max_fail=spec.max_fail, epochs=spec.epochs)
     rounds = []
     X, y, cid, t = expert_ds.X, expert_ds.y, expert_ds.cond_id, expert_ds.t
     origin = np.zeros(len(y), dtype=np.int16)             # 0: the expert's trajectories, r: DAgger round r
