@@ -227,3 +227,14 @@ def test_an_unknown_option_is_named_before_a_missing_required_one():
     _one_line_error(p, "annmpc verify-expert: error: unrecognized arguments: --bogus")
     p = run_cli("simulate", "--contr", "mpc", "--t-end", "0.11", "--json")
     assert p.returncode == 0
+
+
+def test_a_closed_stdout_ends_a_command_quietly():
+    # `annmpc budget | head`: the reader leaves; no traceback, SIGPIPE's status (128 + 13)
+    script = ("import os, sys\n"
+              "r, w = os.pipe(); os.close(r); os.dup2(w, 1)\n"
+              "import annmpc.cli as c\n"
+              "c._main = lambda argv: print('x' * 200000, flush=True) or 0\n"
+              "sys.exit(c.main([]))\n")
+    p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 141 and p.stderr == "", p.stderr

@@ -42,6 +42,17 @@ def build_parser(command: str | None = None) -> Parser:
 
 
 def main(argv=None) -> int:
+    try:
+        return _main(argv)
+    except BrokenPipeError:
+        # the reader of stdout left (`annmpc budget | head`): stop quietly with SIGPIPE's status, as
+        # a C tool would; stdout goes to /dev/null so the interpreter's last flush cannot fail again
+        import os
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+
+
+def _main(argv) -> int:
     single_threaded_blas()
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(argv[0] if argv else None)
