@@ -72,6 +72,8 @@ def test_cache_keys_follow_what_the_network_depends_on():
     assert d == d0 and m != m0
     d, m = hardware_keys(HardwareSpec(P, epochs=4000))
     assert d == d0 and m != m0
+    d, m = hardware_keys(HardwareSpec(P, targets="soft"))
+    assert d == d0 and m != m0
 
 
 def test_cache_keys_follow_the_code(monkeypatch, tmp_path):
@@ -177,6 +179,8 @@ def test_hardware_options_are_checked_before_any_work(tmp_path):
                       (["--profile", "hardware", "--max-fail", "0"], "--max-fail"),
                       (["--epochs", "4000"], "apply to --profile hardware"),
                       (["--profile", "hardware", "--epochs", "0"], "--epochs"),
+                      (["--targets", "soft"], "apply to --profile hardware"),
+                      (["--profile", "hardware", "--targets", "fuzzy"], "--targets"),
                       (["--profile", "hardware", "--horizon", "4"], "--horizon"),
                       (["--profile", "hardware", "--rated-R", "-1"], "--rated-R"),
                       # options that shape the trained network contradict --model (they were ignored)
@@ -239,4 +243,29 @@ def test_training_options_reach_the_trainer(monkeypatch):
     monkeypatch.setattr(T, "train", fake)
     with pytest.raises(_Stop):
         train_hardware(spec, dataset=ds, workers=1)
-    assert [(c.hidden, c.seed, c.max_fail, c.epochs, c.optimizer) for c in seen] == [(5, 3, 30, 4000, "scg")]
+    assert [(c.hidden, c.seed, c.max_fail, c.epochs, c.optimizer, c.soft_alpha) for c in seen] == \
+        [(5, 3, 30, 4000, "scg", 0.0)]
+
+
+def test_soft_targets_train_a_hardware_network():
+    # --targets soft end to end on a tiny envelope with a DAgger round (costs of the visited states too)
+    from annmpc.learn.hardware import SOFT_ALPHA, expert_dataset
+    spec = HardwareSpec(P, horizon=2, small=True, t_run=0.04, hidden=6, epochs=40, dagger_rounds=1, targets="soft")
+    model, report = train_hardware(spec, dataset=expert_dataset(spec, workers=1), workers=1)
+    rounds = report["rounds"]
+    assert len(rounds) == 2 and all(r["soft_temperature"] > 0 for r in rounds)
+    assert rounds[0]["test_accuracy"] > 0.5
+    assert model.meta["training"]["optimizer"]["soft_alpha"] == SOFT_ALPHA
+    assert model.meta["hardware"]["spec"]["targets"] == "soft"
+
+
+@pytest.mark.parametrize("horizon", [1, 3])
+def test_first_costs_rank_the_experts_label_first(horizon):
+    # the soft targets' costs: argmin over the 7 first vectors (first minimum) is the label
+    from annmpc.learn.hardware import expert_dataset, first_costs, soft_targets
+    spec = HardwareSpec(P, horizon=horizon, small=True, t_run=0.04)
+    ds = expert_dataset(spec, workers=1).select(spec.feature_names)
+    J1 = first_costs(spec, ds.conditions, spec.feature_names, ds.X, ds.cond_id)
+    assert J1.shape == (ds.n_samples, 7) and np.array_equal(np.argmin(J1, axis=1), ds.y)
+    q, T = soft_targets(J1, np.arange(ds.n_samples))
+    assert T > 0 and np.allclose(q.sum(axis=1), 1) and np.array_equal(np.argmax(q, axis=1), ds.y)

@@ -83,6 +83,70 @@ def test_hand_written_gradient_equals_autograd():
         assert torch.allclose(p.grad, q.grad, rtol=1e-10, atol=1e-14)
 
 
+@pytest.mark.parametrize("chunk", [4096, 64])
+def test_soft_target_gradient_equals_autograd(monkeypatch, chunk):
+    # CE + alpha KL(q || softmax(z)): the closure, the minibatch closure and every split's loss
+    import torch
+    import torch.nn.functional as F
+    monkeypatch.setattr(_Net, "CHUNK", chunk)
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-1, 1, (300, 8))
+    y = rng.integers(0, 7, 300)
+    q = rng.dirichlet(np.full(7, 0.3), 300)
+    q[:10] = np.eye(7)[y[:10]]                       # exact zeros in q (0 log 0 = 0)
+    tr, va, te = np.arange(200), np.arange(200, 250), np.arange(250, 300)
+    w = nguyen_widrow(rng, 5, 8)
+    alpha = 0.7
+    net = _Net(X, y, tr, va, te, w, soft=q, alpha=alpha)
+
+    def ref(idx, ps):
+        z = torch.tanh(torch.from_numpy(X[idx]) @ ps[0].T + ps[1]) @ ps[2].T + ps[3]
+        logp = F.log_softmax(z, dim=1)
+        qt = torch.from_numpy(q[idx])
+        kl = (qt * (torch.log(torch.where(qt > 0, qt, torch.ones_like(qt))) - logp)).sum(1)
+        return (F.cross_entropy(z, torch.from_numpy(y[idx]), reduction="none") + alpha * kl).mean()
+    loss = float(net.closure())
+    ps = [torch.tensor(a, requires_grad=True) for a in w]
+    r = ref(tr, ps) / 7
+    r.backward()
+    assert loss == pytest.approx(r.item(), rel=1e-12)
+    for p, g in zip(net.params, ps):
+        assert torch.allclose(p.grad, g.grad, rtol=1e-10, atol=1e-14)
+    m = net.metrics()
+    for part, idx in (("train", tr), ("val", va), ("test", te)):
+        with torch.no_grad():
+            assert m[part][0] == pytest.approx(ref(idx, [torch.tensor(a) for a in w]).item(), rel=1e-12), part
+    net._cache = None
+    assert net.metrics()["train"] == pytest.approx(m["train"], rel=1e-12)
+    cols = torch.tensor([3, 17, 5, 199, 42])
+    bl = net.batch_closure(cols)
+    ps = [torch.tensor(a, requires_grad=True) for a in w]
+    rb = ref(tr[cols.numpy()], ps) / 7
+    rb.backward()
+    assert bl == pytest.approx(rb.item(), rel=1e-12)
+    for p, g in zip(net.params, ps):
+        assert torch.allclose(p.grad, g.grad, rtol=1e-10, atol=1e-14)
+
+
+def test_soft_targets_are_checked_and_train(tiny):
+    n = tiny.n_samples
+    q = np.full((n, 7), 1 / 7)
+    for cfg, soft in ((TrainConfig(hidden=4, epochs=2, soft_alpha=1.0), None),
+                      (TrainConfig(hidden=4, epochs=2), q),
+                      (TrainConfig(hidden=4, epochs=2, soft_alpha=1.0), q[:-1]),
+                      (TrainConfig(hidden=4, epochs=2, soft_alpha=1.0), q * 2)):
+        with pytest.raises(ConfigError):
+            train(tiny, cfg, soft=soft)
+    with pytest.raises(ConfigError):
+        TrainConfig(soft_alpha=-1.0)
+    # targets that are the labels themselves: CE + alpha KL = (1 + alpha) CE, the same minimiser
+    onehot = np.eye(7)[tiny.y]
+    r = train(tiny, TrainConfig(hidden=8, epochs=60, max_fail=1000, soft_alpha=1.0), soft=onehot)
+    assert r.metrics["test_accuracy"] > 0.8
+    assert r.model.meta["training"]["optimizer"]["soft_alpha"] == 1.0
+    assert "soft_alpha" not in train(tiny, TrainConfig(hidden=4, epochs=1)).model.meta["training"]["optimizer"]
+
+
 def test_blocks_cover_every_column(monkeypatch):
     """The blocked pass equals the one-block pass (CHUNK smaller than the data)."""
     rng = np.random.default_rng(1)

@@ -29,7 +29,7 @@ def _hardware_spec(a, params):
         raise UsageError("--delay-comp is implied by --profile hardware (its expert is delay-compensated)")
     return hardware_spec_from(params, horizon=a.horizon, lambda_u=a.lambda_u, rated_R=a.rated_R, hidden=a.hidden,
                               dagger_rounds=a.dagger_rounds, seed=a.seed, features=a.features,
-                              max_fail=a.max_fail, epochs=a.epochs)
+                              max_fail=a.max_fail, epochs=a.epochs, targets=a.targets)
 
 
 def cmd_firmware(a) -> int:
@@ -47,12 +47,14 @@ def cmd_firmware(a) -> int:
     except ValueError as e:
         raise UsageError(f"fixed-point MPC: {e}: set --v-range / --i-range") from None
     if a.profile == "paper" and (a.rated_R is not None or a.dagger_rounds is not None or a.features is not None
-                                 or a.max_fail is not None or a.epochs is not None):
-        raise UsageError("--rated-R, --dagger-rounds, --max-fail, --epochs and --features apply to --profile hardware")
+                                 or a.max_fail is not None or a.epochs is not None or a.targets is not None):
+        raise UsageError("--rated-R, --dagger-rounds, --max-fail, --epochs, --targets and --features apply to "
+                         "--profile hardware")
     if a.model:
         given = [flag for flag, v in (("--hidden", a.hidden), ("--rated-R", a.rated_R),
                                       ("--dagger-rounds", a.dagger_rounds), ("--max-fail", a.max_fail),
-                                      ("--epochs", a.epochs), ("--features", a.features)) if v is not None]
+                                      ("--epochs", a.epochs), ("--targets", a.targets),
+                                      ("--features", a.features)) if v is not None]
         if given:
             raise UsageError(f"{', '.join(given)} {'shapes' if len(given) == 1 else 'shape'} the network trained "
                              f"here; with --model the network is {a.model} as trained: drop "
@@ -150,13 +152,17 @@ def register(sub) -> None:
     p.add_argument("--rated-R", dest="rated_R", type=si_value("ohm"),
                    help="hardware profile: rated resistive load [ohm] of the envelope (default 10)")
     p.add_argument("--dagger-rounds", type=int_in(0, 10),
-                   help="hardware profile: DAgger rounds (the network drives, the expert relabels; default 1)")
+                   help="hardware profile: DAgger rounds (the network drives, the expert relabels; default 1 at horizon 1 and 2, 0 at 3)")
     p.add_argument("--max-fail", type=int_in(1, 1000),
                    help="hardware profile: stop training after this many validation failures in a row "
-                        "(default 6, MATLAB's; more patience helps small networks at horizon 3)")
+                        "(default 6, MATLAB's, at horizon 1 and 2; 200 at 3)")
     p.add_argument("--epochs", type=int_in(1, 100_000),
-                   help="hardware profile: the most SCG epochs of each training (default 1000, MATLAB's; with "
-                        "--max-fail 30 or more, small horizon-3 networks keep improving past it)")
+                   help="hardware profile: the most SCG epochs of each training (default 1000, MATLAB's, at "
+                        "horizon 1 and 2; 5000 at 3)")
+    p.add_argument("--targets", choices=("hard", "soft"),
+                   help="hardware profile: train on the expert's decisions (hard; default at horizon 1 and 2) "
+                        "or also on its preference among all 7 vectors from its costs (soft, + KL to a "
+                        "softmax of the costs; default at horizon 3)")
     p.add_argument("--features", choices=("expert", "full"),
                    help="hardware profile: network inputs, expert (default: what the expert's decision depends "
                         "on, 13 inputs) or full (the 8 measurements, the previous 8, the applied vector: 19)")
@@ -165,7 +171,7 @@ def register(sub) -> None:
                         f"one annmpc generated, with no file added or edited since")
     p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"dataset/model cache (default {DEFAULT_CACHE})")
     p.add_argument("--hidden", type=int_in(1, 1024),
-                   help="hidden units of the network trained here (default 15 paper; hardware 8 / 11 / 24 at "
+                   help="hidden units of the network trained here (default 15 paper; hardware 8 / 11 / 12 at "
                         "horizon 1 / 2 / 3)")
     p.add_argument("--seed", type=int_in(0, 2**63 - 1), default=0, help="training seed of the default model (default 0)")
     p.add_argument("--tanh", choices=("table", "libm"), default="table",

@@ -83,6 +83,7 @@ class TrainConfig:
     seed: int = 0
     threads: int = 1
     precondition: str = "whiten"  # or "none" (MATLAB: SCG directly on the mapminmax inputs)
+    soft_alpha: float = 0.0       # weight of the soft targets' KL term (train(..., soft=...)); 0: labels only
 
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
@@ -106,16 +107,19 @@ class TrainConfig:
             raise ConfigError(f"batch size must be 1..{CHUNK}, got {self.batch_size!r}")
         if not (isinstance(self.threads, int) and 1 <= self.threads <= 256):
             raise ConfigError(f"threads must be 1..256, got {self.threads!r}")
+        if not (math.isfinite(self.soft_alpha) and 0 <= self.soft_alpha <= 100):
+            raise ConfigError(f"soft-target weight must be in [0, 100], got {self.soft_alpha!r}")
         if self.precondition not in PRECONDITIONERS:
             raise ConfigError(f"precondition must be one of {', '.join(PRECONDITIONERS)}, "
                               f"got {self.precondition!r}")
 
     def optimizer_settings(self) -> dict:
+        soft = {"soft_alpha": self.soft_alpha} if self.soft_alpha else {}
         if self.optimizer == "scg":
             return {"name": "scg", "sigma": self.sigma, "lambda": self.lambda_, "min_grad": self.min_grad,
                     "epochs": self.epochs, "max_fail": self.max_fail, "batch": "full",
-                    "precondition": self.precondition}
-        return {"name": self.optimizer, "precondition": self.precondition, "lr": self.lr or DEFAULT_LR[self.optimizer], "min_grad": self.min_grad,
+                    "precondition": self.precondition, **soft}
+        return {**soft, "name": self.optimizer, "precondition": self.precondition, "lr": self.lr or DEFAULT_LR[self.optimizer], "min_grad": self.min_grad,
                 "epochs": self.epochs, "max_fail": self.max_fail,
                 "batch": self.batch_size if self.optimizer == "adam" else "full",
                 **({"max_iter_per_epoch": LBFGS_ITERS, "history_size": 100, "line_search": "strong_wolfe"}
@@ -224,14 +228,25 @@ def confusion_matrix(y_true, y_pred, n: int = N_VECTORS) -> list:
     return m.tolist()
 
 
-def train(ds, cfg: TrainConfig = TrainConfig(), *, progress: bool = False, split=None) -> TrainResult:
-    """Train one network on dataset ``ds`` (an annmpc Dataset); see the module docstring."""
+def train(ds, cfg: TrainConfig = TrainConfig(), *, progress: bool = False, split=None, soft=None) -> TrainResult:
+    """Train one network on dataset ``ds`` (an annmpc Dataset); see the module docstring.
+
+    ``soft`` (N, 7): a target distribution per sample (e.g. from the expert's costs), used with
+    ``cfg.soft_alpha`` > 0: the loss is then cross-entropy to the labels + soft_alpha x KL(soft ||
+    network), on every split (validation too: early stopping watches the same loss)."""
     import torch
 
     t0 = time.perf_counter()
     rotation = ds.rotation                  # one model, one reference rotation: check before training
     X, y = np.asarray(ds.X, np.float64), np.asarray(ds.y, np.int64)
     n, n_in = X.shape
+    if (soft is None) != (cfg.soft_alpha == 0):
+        raise ConfigError("soft targets and a soft-target weight > 0 go together")
+    if soft is not None:
+        soft = np.asarray(soft, np.float64)
+        if soft.shape != (n, N_VECTORS) or not np.all(np.isfinite(soft)) or soft.min() < 0 \
+                or np.abs(soft.sum(axis=1) - 1).max() > 1e-9:
+            raise ConfigError(f"soft targets must be ({n}, {N_VECTORS}) probabilities")
     tr, va, te = split if split is not None else split_indices(n, cfg.seed)
     x_min, x_max = X[tr].min(axis=0), X[tr].max(axis=0)
     gain, offset = minmax_gain_offset(x_min, x_max)
@@ -244,7 +259,7 @@ def train(ds, cfg: TrainConfig = TrainConfig(), *, progress: bool = False, split
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     try:
-        net = _Net(Z, y, tr, va, te, (W1, b1, W2, b2))
+        net = _Net(Z, y, tr, va, te, (W1, b1, W2, b2), soft=soft, alpha=cfg.soft_alpha)
         opt = _make_optimizer(cfg, net.params)
         hist = {f"{p}_{m}": [] for p in ("train", "val", "test") for m in ("loss", "acc")}
 
@@ -334,7 +349,7 @@ class _Net:
 
     CHUNK = CHUNK
 
-    def __init__(self, Xs, y, tr, va, te, weights):
+    def __init__(self, Xs, y, tr, va, te, weights, soft=None, alpha: float = 0.0):
         import torch
         dt = torch.float64
         parts = (("train", tr), ("val", va), ("test", te))
@@ -345,6 +360,15 @@ class _Net:
         self.scale = 1.0 / (max(n, 1) * N_VECTORS)                 # MATLAB crossentropy: mean over N x 7
         self.Ys = torch.zeros((N_VECTORS, n), dtype=dt)           # one-hot targets times the scale
         self.Ys[self.y["train"][0], torch.arange(n)] = self.scale
+        # Soft targets q (7, n) per split: the loss per sample is CE + alpha KL(q || p) =
+        # (1 + alpha) logsumexp(z) - z_y - alpha q.z + alpha q.log q, whose gradient in the logits
+        # is (1 + alpha) softmax - onehot - alpha q: the targets Ys gain alpha q.
+        self.alpha, self.Q, self.qlogq = float(alpha), None, {}
+        if soft is not None and self.alpha > 0:
+            self.Q = {p: torch.from_numpy(np.ascontiguousarray(soft[idx].T)).to(dt) for p, idx in parts}
+            self.qlogq = {p: float(np.sum(soft[idx] * np.log(np.where(soft[idx] > 0, soft[idx], 1.0))))
+                          for p, idx in parts}
+            self.Ys.add_(self.Q["train"], alpha=self.alpha * self.scale)
         c = min(self.CHUNK, max(n, len(va), len(te), 1))
         self._H = torch.empty((h, c), dtype=dt)                   # tanh activations
         self._D = torch.empty((h, c), dtype=dt)                   # 1 - h^2
@@ -386,9 +410,15 @@ class _Net:
             h, z = self._forward(x, n)
             zy = z.gather(0, yb)                                   # shifted logit of the true class
             correct += int((zy >= 0.0).sum())
-            s = z.exp_().sum(dim=0, keepdim=True)
-            ce += float(s.log().sum() - zy.sum())
-            z.mul_(self.scale / s).sub_(self.Ys[:, c0:c0 + n])    # d loss / d logits
+            if self.Q is None:
+                s = z.exp_().sum(dim=0, keepdim=True)
+                ce += float(s.log().sum() - zy.sum())
+                z.mul_(self.scale / s).sub_(self.Ys[:, c0:c0 + n])    # d loss / d logits
+            else:
+                qz = float((self.Q["train"][:, c0:c0 + n] * z).sum())
+                s = z.exp_().sum(dim=0, keepdim=True)
+                ce += float((1.0 + self.alpha) * s.log().sum() - zy.sum()) - self.alpha * qz
+                z.mul_((1.0 + self.alpha) * self.scale / s).sub_(self.Ys[:, c0:c0 + n])
             d = torch.addcmul(self._one, h, h, value=-1.0, out=self._D[:, :n])
             g = torch.mm(W2.T, z, out=self._G[:, :n]).mul_(d)
             gW1.addmm_(g, x.T)
@@ -396,6 +426,7 @@ class _Net:
             gW2.addmm_(z, h.T)
             gb2.add_(z.sum(dim=1))
         n_tr = self.XT["train"].shape[1]
+        ce += self.alpha * self.qlogq.get("train", 0.0)
         self._cache = (self._flat(), ce / max(n_tr, 1), correct / max(n_tr, 1))
         for p, g in zip(self.params, grads):
             p.grad = g
@@ -411,9 +442,15 @@ class _Net:
         scale = 1.0 / (n * N_VECTORS)
         h, z = self._forward(x, n)
         zy = z.gather(0, yb)
+        a = self.alpha if self.Q is not None else 0.0
+        q = self.Q["train"][:, cols] if a else None
+        qz = float((q * z).sum()) if a else 0.0
         s = z.exp_().sum(dim=0, keepdim=True)
-        ce = float(s.log().sum() - zy.sum())
-        z.mul_(scale / s).scatter_add_(0, yb, torch.full((1, n), -scale, dtype=z.dtype))
+        ce = float((1.0 + a) * s.log().sum() - zy.sum()) - a * qz
+        z.mul_((1.0 + a) * scale / s).scatter_add_(0, yb, torch.full((1, n), -scale, dtype=z.dtype))
+        if a:
+            z.sub_(q, alpha=a * scale)
+            ce += a * float((q * torch.log(torch.where(q > 0, q, torch.ones_like(q)))).sum())
         d = torch.addcmul(self._one, h, h, value=-1.0, out=self._D[:, :n])
         g = torch.mm(W2.T, z, out=self._G[:, :n]).mul_(d)
         for p, gr in zip(self.params, (g @ x.T, g.sum(dim=1), z @ h.T, z.sum(dim=1))):
@@ -421,8 +458,9 @@ class _Net:
         return ce * scale
 
     def metrics(self) -> dict:
-        """{split: (per-sample cross-entropy, accuracy)} at the current weights. (Accuracy here
-        counts a tie for the maximum as correct; the final metrics use the exported model.)"""
+        """{split: (per-sample loss, accuracy)} at the current weights; the loss is the cross-entropy
+        (+ alpha KL with soft targets). (Accuracy here counts a tie for the maximum as correct; the
+        final metrics use the exported model.)"""
         import torch
         out = {}
         for p in ("train", "val", "test"):
@@ -434,11 +472,16 @@ class _Net:
                 out[p] = self._cache[1:]
                 continue
             ce, correct = 0.0, 0
-            for _c0, n, x, yb in self._blocks(p):
+            for c0, n, x, yb in self._blocks(p):
                 _h, z = self._forward(x, n)
                 zy = z.gather(0, yb)
                 correct += int((zy >= 0.0).sum())
-                ce += float(z.exp_().sum(dim=0).log_().sum() - zy.sum())
+                if self.Q is None:
+                    ce += float(z.exp_().sum(dim=0).log_().sum() - zy.sum())
+                else:                      # CE + alpha KL, the loss the closure minimises
+                    qz = float((self.Q[p][:, c0:c0 + n] * z).sum())
+                    ce += float((1.0 + self.alpha) * z.exp_().sum(dim=0).log_().sum() - zy.sum()) - self.alpha * qz
+            ce += self.alpha * self.qlogq.get(p, 0.0)
             out[p] = (ce / n_p, correct / n_p)
         return out
 
