@@ -203,11 +203,16 @@ def test_parse_loads():
     assert isinstance(parse_loads("open", P)[0].load, OpenCircuit)
 
 
-def test_default_hidden_units_follow_the_horizon():
-    from annmpc.learn.hardware import DEFAULT_HIDDEN, hardware_spec_from
+def test_default_training_follows_the_horizon():
+    from annmpc.learn.hardware import DEFAULT_HIDDEN, DEFAULT_TRAINING, hardware_spec_from
     for h in (1, 2, 3):
-        assert hardware_spec_from(P, horizon=h, hidden=None).hidden == DEFAULT_HIDDEN[h]
+        spec = hardware_spec_from(P, horizon=h, hidden=None)
+        assert spec.hidden == DEFAULT_HIDDEN[h]
+        assert {k: getattr(spec, k) for k in DEFAULT_TRAINING[h]} == DEFAULT_TRAINING[h]
+        # the defaults given explicitly are the same network (same cache keys)
+        assert hardware_keys(HardwareSpec(P, horizon=h, **DEFAULT_TRAINING[h])) == hardware_keys(spec)
     assert hardware_spec_from(P, horizon=3, hidden=5).hidden == 5
+    assert hardware_spec_from(P, horizon=3, targets="hard", max_fail=6).targets == "hard"
 
 
 def test_cached_hardware_inputs_are_the_networks_features_of_its_dataset(tmp_path):
@@ -269,3 +274,23 @@ def test_first_costs_rank_the_experts_label_first(horizon):
     assert J1.shape == (ds.n_samples, 7) and np.array_equal(np.argmin(J1, axis=1), ds.y)
     q, T = soft_targets(J1, np.arange(ds.n_samples))
     assert T > 0 and np.allclose(q.sum(axis=1), 1) and np.array_equal(np.argmax(q, axis=1), ds.y)
+    if horizon == 3:
+        # DAgger-style rows: vectors the expert did not choose, relabelled; another column order,
+        # conditions interleaved, more than one 4096-row chunk per condition
+        full = expert_dataset(spec, workers=1)
+        rng = np.random.default_rng(5)
+        Xs, ys, cs = [], [], []
+        for i, c in enumerate(full.conditions[:2]):
+            X8 = full.X[full.cond_id == i][:, :8]
+            X8 = np.concatenate([X8] * 4)[:5000]
+            applied = rng.integers(0, 7, len(X8))
+            Xs.append(feat.build(FEATURE_SETS["full"], X8, applied))
+            ys.append(relabel(spec, c.params, X8, applied))
+            cs.append(np.full(len(X8), i))
+        X, y, cid = np.concatenate(Xs), np.concatenate(ys), np.concatenate(cs)
+        order, cols = rng.permutation(len(y)), rng.permutation(len(FEATURE_SETS["full"]))
+        names = [FEATURE_SETS["full"][j] for j in cols]
+        J = first_costs(spec, full.conditions, names, X[order][:, cols], cid[order])
+        assert np.array_equal(np.argmin(J, axis=1), y[order])
+        with pytest.raises(ConfigError, match="vref_beta"):
+            first_costs(spec, full.conditions, [n for n in names if n != "vref_beta"], X[:, :-1], cid)

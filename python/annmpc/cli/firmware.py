@@ -152,7 +152,8 @@ def register(sub) -> None:
     p.add_argument("--rated-R", dest="rated_R", type=si_value("ohm"),
                    help="hardware profile: rated resistive load [ohm] of the envelope (default 10)")
     p.add_argument("--dagger-rounds", type=int_in(0, 10),
-                   help="hardware profile: DAgger rounds (the network drives, the expert relabels; default 1 at horizon 1 and 2, 0 at 3)")
+                   help="hardware profile: DAgger rounds (the network drives, the expert relabels; default 1 "
+                        "at horizon 1 and 2, 0 at 3)")
     p.add_argument("--max-fail", type=int_in(1, 1000),
                    help="hardware profile: stop training after this many validation failures in a row "
                         "(default 6, MATLAB's, at horizon 1 and 2; 200 at 3)")

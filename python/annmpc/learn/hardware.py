@@ -62,10 +62,10 @@ DEFAULT_RATED_R = 10.0          # ohm: the paper's Table II load
 #   epochs) 12 units 0.969, 16 0.975, 24 0.979 (seed 1 0.977; other plant 16 0.969, 24 0.978), so
 #   h3 had 24 units, which fit no C28x budget (worst 1,754 / 1,184 / 1,868 cycles). At 12 units
 #   (the largest whose q16 and q32 C fit) longer training lifts that (patience 30, 1,000 epochs:
-#   0.9775; 200 / 5,000: 0.9814, seed 1 0.9747, other plant 0.9690, expert data only), and soft
-#   targets from the expert's costs lift the hard cases: 0.9815, seed 1 0.9739, other plant 0.9754
-#   (expert data only); with a DAgger round 0.9804 / other plant 0.9778 at twice the time (10-12
-#   min cold here), so h3 trains on the expert's data alone.
+#   0.9775; 200-300 / 4,000-5,000: 0.9814, seed 1 0.9747, other plant 0.9689, expert data only),
+#   and soft targets from the expert's costs lift the hard cases: 0.9814, seed 1 0.9739, other
+#   plant 0.9758 (expert data only); with a DAgger round 0.9804 / other plant 0.9778 at twice the
+#   time (10-12 min cold here), so h3 trains on the expert's data alone.
 DEFAULT_TRAINING = {
     1: {"hidden": 8, "targets": "hard", "max_fail": 6, "epochs": 1000, "dagger_rounds": 1},
     2: {"hidden": 11, "targets": "hard", "max_fail": 6, "epochs": 1000, "dagger_rounds": 1},
@@ -198,6 +198,11 @@ def first_costs(spec: HardwareSpec, conds, names, X, cond_id) -> np.ndarray:
     ``conds`` (each row's plant). argmin over the 7 (first minimum) is the expert's label."""
     X = np.asarray(X, dtype=float)
     col = {n: X[:, i] for i, n in enumerate(names)}
+    need = [f"{a}_{b}" for a in ("if", "vc", "vref") for b in ("alpha", "beta")] + \
+        [f"{a}_{b}_prev" for a in ("if", "vc") for b in ("alpha", "beta")] + list(feat.APPLIED_NAMES)
+    missing = [n for n in need if n not in col]
+    if missing:
+        raise ConfigError(f"the expert's costs need the input(s) {', '.join(missing)}")
     cplx = lambda a: col[f"{a}_alpha"] + 1j * col[f"{a}_beta"]        # noqa: E731
     i_f, v_c, vref = cplx("if"), cplx("vc"), cplx("vref")
     if_p = col["if_alpha_prev"] + 1j * col["if_beta_prev"]
@@ -227,7 +232,7 @@ def soft_targets(J1, train_rows) -> tuple:
     and the second best first vector on ``train_rows``."""
     dJ = J1 - J1.min(axis=1, keepdims=True)
     gap = float(np.median(np.sort(dJ[train_rows], axis=1)[:, 1])) if len(train_rows) else 0.0
-    T = SOFT_T_REL * gap if gap > 0 else 1.0
+    T = SOFT_T_REL * gap if gap > 0 else 1.0          # (no training rows or no gap: any T, 1 V^2)
     q = np.exp(-dJ / T)
     return q / q.sum(axis=1, keepdims=True), T
 

@@ -12,7 +12,8 @@ What MATLAB's ``patternnet(H, 'trainscg')`` does, and what we do:
   * performance = MATLAB's ``crossentropy``: the mean of -t log(y) over all N x 7 target
     elements, i.e. our per-sample cross-entropy divided by 7 (the paper's "validation error
     0.11108" is on this scale). SCG minimises exactly this, so trainscg's lambda and min_grad
-    defaults keep their meaning. Metrics report the per-sample cross-entropy (nats);
+    defaults keep their meaning (with soft targets, ``train(soft=...)``, the minimised loss, its
+    history and early stopping add soft_alpha x KL). Metrics report the per-sample cross-entropy (nats);
   * SCG (:class:`annmpc.scg.SCG`, full batch, sigma 5e-5, lambda 5e-7, min_grad 1e-6), at most
     1000 epochs, stop after 6 consecutive validation failures (an epoch whose validation
     performance is worse than the best so far; an equal one neither counts nor resets), keep the
@@ -119,7 +120,8 @@ class TrainConfig:
             return {"name": "scg", "sigma": self.sigma, "lambda": self.lambda_, "min_grad": self.min_grad,
                     "epochs": self.epochs, "max_fail": self.max_fail, "batch": "full",
                     "precondition": self.precondition, **soft}
-        return {**soft, "name": self.optimizer, "precondition": self.precondition, "lr": self.lr or DEFAULT_LR[self.optimizer], "min_grad": self.min_grad,
+        return {**soft, "name": self.optimizer, "precondition": self.precondition,
+                "lr": self.lr or DEFAULT_LR[self.optimizer], "min_grad": self.min_grad,
                 "epochs": self.epochs, "max_fail": self.max_fail,
                 "batch": self.batch_size if self.optimizer == "adam" else "full",
                 **({"max_iter_per_epoch": LBFGS_ITERS, "history_size": 100, "line_search": "strong_wolfe"}
@@ -549,7 +551,9 @@ def without_timings(obj):
 
 def _meta(ds, cfg: TrainConfig, metrics: dict, grid=None) -> dict:
     training = {"optimizer": cfg.optimizer_settings(), "hidden": cfg.hidden,
-                "loss": "softmax cross-entropy (SCG minimises MATLAB's crossentropy = per-sample / 7)",
+                "loss": "softmax cross-entropy (SCG minimises MATLAB's crossentropy = per-sample / 7)"
+                        + (f" + {cfg.soft_alpha:g} x KL(soft targets || softmax); the history and early stopping "
+                           "use that sum, the metrics' cross-entropies the labels'" if cfg.soft_alpha else ""),
                 "init": "nguyen-widrow (MATLAB initnw; softmax layer uniform [-1, 1])"
                         + (" on the whitened inputs" if cfg.precondition == "whiten" else ""),
                 "precondition": cfg.precondition,

@@ -105,8 +105,9 @@ def render_markdown(d: dict) -> str:
         L += ["Hidden-layer size within the goal, same inputs and arithmetic (the generator's op formulas "
               "with the layer sizes changed: the real size's row equals the estimate above). Retrain with "
               "`--hidden N` and check the network's accuracy; with a tanh or logsig hidden layer the cycles "
-              "of a size do not depend on its weights. A hardware network trained longer (`--max-fail 300 "
-              "--epochs 4000`) keeps more of its accuracy at a smaller size (README, hardware profile).", "",
+              "of a size do not depend on its weights. A hardware network trained longer and on the "
+              "expert's costs (`--targets soft --max-fail 200 --epochs 5000`, the horizon-3 defaults) keeps "
+              "more of its accuracy at a smaller size (README, hardware profile).", "",
               _table(["controller", "hidden units", "worst (RAM)", "goal", "cycles per unit", "largest within goal",
                       "its worst"], hrows), ""]
     others = [r for r in rows if r["variant"] != "default" and not r["estimate"]["goal"]["meets"]]

@@ -67,7 +67,7 @@ def plot_history(result, path, title: str = "") -> None:
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
     a1.set_yscale("log")
-    a1.set_ylabel("cross-entropy [nats/sample]")
+    a1.set_ylabel("loss [nats/sample]")             # cross-entropy (+ alpha KL with soft targets)
     a2.set_ylabel("accuracy")
     a2.set_xlabel("epoch")
     if title:
