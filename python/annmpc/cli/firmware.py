@@ -10,6 +10,10 @@ from .common import (DEFAULT_CACHE, DEFAULT_FIRMWARE, UsageError, add_mpc_args, 
 
 PAPER_MARGIN = 2.0           # fixed-point ANN: declared input range = training range x margin
 HARDWARE_MARGIN = 1.5
+# The options that train a hardware network (flag, argparse dest): refused with --profile paper,
+# and, with --hidden, beside --model (which brings a network as trained)
+HARDWARE_TRAINING = (("--rated-R", "rated_R"), ("--dagger-rounds", "dagger_rounds"), ("--max-fail", "max_fail"),
+                     ("--epochs", "epochs"), ("--targets", "targets"), ("--features", "features"))
 
 
 def tanh_agreement(model, X, table: str = "table") -> float:
@@ -46,15 +50,11 @@ def cmd_firmware(a) -> int:
         declared_ranges(params, a.v_range, a.i_range)
     except ValueError as e:
         raise UsageError(f"fixed-point MPC: {e}: set --v-range / --i-range") from None
-    if a.profile == "paper" and (a.rated_R is not None or a.dagger_rounds is not None or a.features is not None
-                                 or a.max_fail is not None or a.epochs is not None or a.targets is not None):
-        raise UsageError("--rated-R, --dagger-rounds, --max-fail, --epochs, --targets and --features apply to "
-                         "--profile hardware")
+    flags = [f for f, _ in HARDWARE_TRAINING]
+    if a.profile == "paper" and any(getattr(a, dest) is not None for _, dest in HARDWARE_TRAINING):
+        raise UsageError(f"{', '.join(flags[:-1])} and {flags[-1]} apply to --profile hardware")
     if a.model:
-        given = [flag for flag, v in (("--hidden", a.hidden), ("--rated-R", a.rated_R),
-                                      ("--dagger-rounds", a.dagger_rounds), ("--max-fail", a.max_fail),
-                                      ("--epochs", a.epochs), ("--targets", a.targets),
-                                      ("--features", a.features)) if v is not None]
+        given = [f for f, dest in (("--hidden", "hidden"),) + HARDWARE_TRAINING if getattr(a, dest) is not None]
         if given:
             raise UsageError(f"{', '.join(given)} {'shapes' if len(given) == 1 else 'shape'} the network trained "
                              f"here; with --model the network is {a.model} as trained: drop "

@@ -198,15 +198,11 @@ def first_costs(spec: HardwareSpec, conds, names, X, cond_id) -> np.ndarray:
     ``conds`` (each row's plant). argmin over the 7 (first minimum) is the expert's label."""
     X = np.asarray(X, dtype=float)
     col = {n: X[:, i] for i, n in enumerate(names)}
-    need = [f"{a}_{b}" for a in ("if", "vc", "vref") for b in ("alpha", "beta")] + \
-        [f"{a}_{b}_prev" for a in ("if", "vc") for b in ("alpha", "beta")] + list(feat.APPLIED_NAMES)
-    missing = [n for n in need if n not in col]
+    missing = [n for n in FEATURE_SETS["expert"] if n not in col]        # what the decision depends on
     if missing:
         raise ConfigError(f"the expert's costs need the input(s) {', '.join(missing)}")
-    cplx = lambda a: col[f"{a}_alpha"] + 1j * col[f"{a}_beta"]        # noqa: E731
-    i_f, v_c, vref = cplx("if"), cplx("vc"), cplx("vref")
-    if_p = col["if_alpha_prev"] + 1j * col["if_beta_prev"]
-    vc_p = col["vc_alpha_prev"] + 1j * col["vc_beta_prev"]
+    cplx = lambda a, k="": col[f"{a}_alpha{k}"] + 1j * col[f"{a}_beta{k}"]        # noqa: E731
+    i_f, v_c, vref, if_p, vc_p = cplx("if"), cplx("vc"), cplx("vref"), cplx("if", "_prev"), cplx("vc", "_prev")
     S = np.stack([col[n] for n in feat.APPLIED_NAMES], axis=1).round().astype(np.int64)
     code = S @ np.array([4, 2, 1])
     by_code = np.full(8, -1, np.int64)

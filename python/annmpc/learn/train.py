@@ -412,15 +412,9 @@ class _Net:
             h, z = self._forward(x, n)
             zy = z.gather(0, yb)                                   # shifted logit of the true class
             correct += int((zy >= 0.0).sum())
-            if self.Q is None:
-                s = z.exp_().sum(dim=0, keepdim=True)
-                ce += float(s.log().sum() - zy.sum())
-                z.mul_(self.scale / s).sub_(self.Ys[:, c0:c0 + n])    # d loss / d logits
-            else:
-                qz = float((self.Q["train"][:, c0:c0 + n] * z).sum())
-                s = z.exp_().sum(dim=0, keepdim=True)
-                ce += float((1.0 + self.alpha) * s.log().sum() - zy.sum()) - self.alpha * qz
-                z.mul_((1.0 + self.alpha) * self.scale / s).sub_(self.Ys[:, c0:c0 + n])
+            loss, s, a = self._block_loss(z, zy, "train", slice(c0, c0 + n))
+            ce += loss
+            z.mul_((1.0 + a) * self.scale / s).sub_(self.Ys[:, c0:c0 + n])    # d loss / d logits
             d = torch.addcmul(self._one, h, h, value=-1.0, out=self._D[:, :n])
             g = torch.mm(W2.T, z, out=self._G[:, :n]).mul_(d)
             gW1.addmm_(g, x.T)
@@ -444,13 +438,10 @@ class _Net:
         scale = 1.0 / (n * N_VECTORS)
         h, z = self._forward(x, n)
         zy = z.gather(0, yb)
-        a = self.alpha if self.Q is not None else 0.0
-        q = self.Q["train"][:, cols] if a else None
-        qz = float((q * z).sum()) if a else 0.0
-        s = z.exp_().sum(dim=0, keepdim=True)
-        ce = float((1.0 + a) * s.log().sum() - zy.sum()) - a * qz
+        ce, s, a = self._block_loss(z, zy, "train", cols)
         z.mul_((1.0 + a) * scale / s).scatter_add_(0, yb, torch.full((1, n), -scale, dtype=z.dtype))
         if a:
+            q = self.Q["train"][:, cols]
             z.sub_(q, alpha=a * scale)
             ce += a * float((q * torch.log(torch.where(q > 0, q, torch.ones_like(q)))).sum())
         d = torch.addcmul(self._one, h, h, value=-1.0, out=self._D[:, :n])
@@ -458,6 +449,18 @@ class _Net:
         for p, gr in zip(self.params, (g @ x.T, g.sum(dim=1), z @ h.T, z.sum(dim=1))):
             p.grad = gr
         return ce * scale
+
+    def _block_loss(self, z, zy, part: str, cols):
+        """Loss summed over one block of shifted logits ``z`` (true class's ``zy``), columns ``cols``
+        of split ``part``: sum of logsumexp - z_y, with soft targets (1 + alpha) logsumexp - z_y -
+        alpha q.z (the constant alpha q.log q aside). Exponentiates z in place; returns (loss, the
+        columns' sums of exp, the alpha applied: 0 without soft targets)."""
+        if self.Q is None:
+            s = z.exp_().sum(dim=0, keepdim=True)
+            return float(s.log().sum() - zy.sum()), s, 0.0
+        qz = float((self.Q[part][:, cols] * z).sum())
+        s = z.exp_().sum(dim=0, keepdim=True)
+        return float((1.0 + self.alpha) * s.log().sum() - zy.sum()) - self.alpha * qz, s, self.alpha
 
     def metrics(self) -> dict:
         """{split: (per-sample loss, accuracy)} at the current weights; the loss is the cross-entropy
@@ -478,11 +481,7 @@ class _Net:
                 _h, z = self._forward(x, n)
                 zy = z.gather(0, yb)
                 correct += int((zy >= 0.0).sum())
-                if self.Q is None:
-                    ce += float(z.exp_().sum(dim=0).log_().sum() - zy.sum())
-                else:                      # CE + alpha KL, the loss the closure minimises
-                    qz = float((self.Q[p][:, c0:c0 + n] * z).sum())
-                    ce += float((1.0 + self.alpha) * z.exp_().sum(dim=0).log_().sum() - zy.sum()) - self.alpha * qz
+                ce += self._block_loss(z, zy, p, slice(c0, c0 + n))[0]    # the loss the closure minimises
             ce += self.alpha * self.qlogq.get(p, 0.0)
             out[p] = (ce / n_p, correct / n_p)
         return out
