@@ -176,6 +176,15 @@ def test_applied_vector_fold_is_the_network(features):
         Xi = feat.build(model.features, np.round(X8 * 2 ** 16).astype(np.int64), applied, one=Q16_ONE)
         zi = ann_gen.fixed_emulate(ctx, Xi) / 2.0 ** ctx["qa_out"]
         assert np.max(np.abs(zi - got)) < (0.05 if width == 16 else 1e-3) * max(1.0, np.abs(got).max()), width
+        # the C's bias row of each vector is the network's own b + W_app S to half an LSB of the
+        # layer's sum (one rounding, not a quantised weight per switch input: in q16 those weights
+        # had only Q(qa - 14), up to 2^-5 off each)
+        L1 = ctx["layers"][0]
+        cont, app = ann_gen.split_inputs(model)
+        S = feat.SWITCH_TABLE[:, ctx["applied_legs"]]
+        rows = ann_gen.applied_bias(b1, W1[:, app], S)
+        err = np.abs(np.asarray(L1["b_table_int"]) / 2.0 ** L1["qa"] - rows)
+        assert err.max() <= 2.0 ** -(L1["qa"] + 1), (width, err.max())
 
 
 def test_tanh_table_error_is_small_and_reported():

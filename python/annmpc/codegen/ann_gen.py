@@ -399,27 +399,31 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0,
     layers = []
     for k, (W, b, act) in enumerate(folded_layers(model), start=1):
         L = _layer_frame(k, len(model.layers), W.shape[0], len(cont) if k == 1 else W.shape[1], act)
-        acc_bound = np.abs(b) + np.abs(W) @ b_in                # |any partial sum| <= this, row by row
+        mult = list(range(W.shape[1]))                          # the columns the C multiplies
+        if k == 1 and app:
+            # the applied vector's switch states (exactly 0 or 1: the C indexes its bias row by the
+            # vector) are folded into the bias: one row per vector, b + W_app S rounded once in Q(qa)
+            # (not as int16 weight x input terms: in q16 those weights would get only Q(qa - qx))
+            b_rows = applied_bias(b, W[:, app], feat.SWITCH_TABLE[:, ctx["applied_legs"]])
+            acc_bound = np.abs(b_rows).max(axis=0) + np.abs(W[:, cont]) @ b_in[cont]
+            mult = cont
+        else:
+            acc_bound = np.abs(b) + np.abs(W) @ b_in            # |any partial sum| <= this, row by row
         bz = float(acc_bound.max())
         qa = q_for_bound(bz * 1.01)
         col_max = np.abs(W).max(axis=0)
-        for c in range(W.shape[1]):
+        for c in mult:
             if col_max[c] > 0:
                 if width == 16:                                  # w = W 2^(qa - q_in) must fit int16
                     qa = min(qa, q_for_bound(col_max[c], bits=16) + int(q_in[c]))
                 else:                                            # (w x) >> 32 lands in Q(qa)
                     qa = min(qa, q_for_bound(col_max[c]) + int(q_in[c]) - QMACL_SHIFT)
-        qw = (qa - q_in) if width == 16 else (qa + QMACL_SHIFT - q_in)
-        w_int = np.stack([to_fixed(W[:, c], int(qw[c]), bits) for c in range(W.shape[1])], axis=1)
+        qw = ((qa - q_in) if width == 16 else (qa + QMACL_SHIFT - q_in))[mult]
+        w_int = np.stack([to_fixed(W[:, c], int(q), bits) for c, q in zip(mult, qw)], axis=1)
         b_int = to_fixed(b, qa)
-        if k == 1:
-            # the applied vector's switch states (0 or 1 in Q qx) are folded into the bias: one row
-            # per vector, the same integers as their terms (products exact, sums bounded above)
-            L["w_int_app"] = w_int[:, app]
-            if app:
-                s_int = feat.SWITCH_TABLE[:, ctx["applied_legs"]] << qx[app]
-                L["b_table_int"] = applied_bias_fixed(b_int, L["w_int_app"], s_int, width)
-            w_int, qw = w_int[:, cont], qw[cont]
+        if k == 1 and app:
+            L["b_app"], L["w_app"] = b, W[:, app]              # float64: the emulation's rows (below)
+            L["b_table_int"] = to_fixed(b_rows, qa)
         L.update({"qa": int(qa), "qw": [int(v) for v in qw], "bound_acc": bz,
                   "w_int": np.pad(w_int, ((0, 0), (0, L["cols_pad"] - L["cols"]))), "b_int": b_int})
         if act in ("tanh", "logsig"):
@@ -520,16 +524,6 @@ def _term(w, x, width: int):
     return w * x if width == 16 else qmpy32(w, x, QMACL_SHIFT)
 
 
-def applied_bias_fixed(b_int, w_app, S_int, width: int):
-    """Integer layer-1 bias with the applied vector folded in: b + the terms of the switch-state
-    inputs S_int (..., n_app), as :func:`_dot` would add them (the C's B1 row of that vector)."""
-    S_int = np.asarray(S_int, dtype=np.int64)
-    w_app = np.asarray(w_app, dtype=np.int64)
-    shape = S_int.shape[:-1] + (w_app.shape[0],)
-    return _dot(np.asarray(b_int, dtype=np.int64), lambda c: _term(w_app[:, c], S_int[..., c:c + 1], width),
-                w_app.shape[1], shape)
-
-
 def fixed_emulate(ctx: dict, Xint):
     """Integer logits (int64 arrays holding int32 values) of the generated fixed controller for
     integer network inputs ``Xint`` (shape (..., n_in), features as round(x * 2^16))."""
@@ -540,7 +534,8 @@ def fixed_emulate(ctx: dict, Xint):
         term = lambda c: _term(w[:, c], a[..., c:c + 1], ctx["width"])    # noqa: E731
         bias = L["b_int"]
         if L["k"] == 1 and ctx["app_slots"]:                                # the row of B1[applied]
-            bias = applied_bias_fixed(bias, L["w_int_app"], a_all[..., ctx["app_slots"]], ctx["width"])
+            S = a_all[..., ctx["app_slots"]] >> np.asarray(ctx["qx"])[ctx["app_slots"]]    # 0 or 1
+            bias = to_fixed(applied_bias(L["b_app"], L["w_app"], S), L["qa"])
         acc = _dot(bias, term, L["cols"], a.shape[:-1] + (L["rows"],))
         if L["act"] in ("tanh", "logsig"):
             h = _tanh_fixed(shift32(acc, L["sz"]), ctx)

@@ -102,8 +102,8 @@ def _json_safe_ctx(c: dict) -> dict:
                  "switch_states"):
             continue
         if k == "layers":
-            v = [{kk: vv for kk, vv in L.items() if kk not in ("w", "b", "w_int", "b_int", "w_int_app", "b_table",
-                                                                "b_table_int")} for L in v]
+            v = [{kk: vv for kk, vv in L.items() if kk not in ("w", "b", "w_int", "b_int", "b_app", "w_app",
+                                                                "b_table", "b_table_int")} for L in v]
         if k == "levels":        # the loop structure, without each level's constant tables
             v = [{n: x for n, x in lv.items() if n != "stage"} for lv in v]
         if hasattr(v, "tolist"):
