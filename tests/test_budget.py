@@ -35,7 +35,7 @@ VARIANTS = {
     "h3_delay": (FirmwareOptions(mpc=MPCOptions(horizon=3, delay_comp=True), controllers=MPC_ONLY), 8),
     "h3_io_lambda": (FirmwareOptions(mpc=MPCOptions(horizon=3, measured_io=True, lambda_u=5.0),
                                      controllers=MPC_ONLY), 8),
-    "hw13": (FirmwareOptions(controllers=ANN_ONLY), EXPERT_13),      # the hardware profile's inputs
+    "hw13": (FirmwareOptions(controllers=ANN_ONLY, fixed_tanh="interp"), EXPERT_13),   # the hardware profile's inputs
     "mixed": (FirmwareOptions(controllers=ANN_ONLY), MIXED),
     "hw13_direct": (FirmwareOptions(controllers=ANN_ONLY, fixed_tanh="direct"), EXPERT_13),
 }

@@ -31,7 +31,8 @@ MODELS = {"paper": dict(inputs=8), "hw19": dict(features=feat.HARDWARE_19, hidde
 def ti_build(request, tmp_path_factory):
     d = tmp_path_factory.mktemp(f"ti_{request.param}")
     model = random_model(seed=4, **MODELS[request.param])
-    opts = FirmwareOptions(mpc=MPCOptions(delay_comp=True))
+    # the deep network with the interpolating tanh in q16 too (the default, auto: q16 direct)
+    opts = FirmwareOptions(mpc=MPCOptions(delay_comp=True), fixed_tanh="interp" if request.param == "deep" else "auto")
     generate(model, SystemParams(), d, opts)
     built = build(d, cflags=TI_FLAGS, build_root=tmp_path_factory.mktemp("cffi"))
     return d, model, opts, built

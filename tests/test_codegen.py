@@ -31,7 +31,10 @@ VARIANTS = {    # options, random_model arguments
     "hw19": (FirmwareOptions(mpc=MPCOptions(delay_comp=True)), dict(features=feat.HARDWARE_19, hidden=11)),
     "hw13": (FirmwareOptions(mpc=MPCOptions(delay_comp=True)), dict(features=EXPERT_13, hidden=11)),
     "mixed": (FirmwareOptions(), dict(features=MIXED, hidden=7)),
-    "deep": (FirmwareOptions(), dict(hidden=[12, 9, 6], activations=["tanh", "logsig", "linear"])),
+    "deep": (FirmwareOptions(fixed_tanh="interp"),                  # the default, auto: q16 direct
+             dict(hidden=[12, 9, 6], activations=["tanh", "logsig", "linear"])),
+    "hw13_interp": (FirmwareOptions(mpc=MPCOptions(delay_comp=True), fixed_tanh="interp"),
+                    dict(features=EXPERT_13, hidden=11)),
     "deep_direct": (FirmwareOptions(fixed_tanh="direct"),           # the one-read fixed-point tanh
                     dict(hidden=[12, 9, 6], activations=["tanh", "logsig", "linear"], seed=2)),
 }
@@ -351,6 +354,31 @@ def test_fixed_controllers_equal_their_emulation(firmware):
             assert cc.step_raw(xi) == em.step(xi) and cc.debug() == em.costs, (name, k)
 
 
+def test_q16_inputs_round_to_nearest_and_saturate(firmware):
+    """The 16-bit ANN takes each input to the nearest step of its Q (+ half an LSB, then the
+    floor shift: no half-LSB bias), after the clamp to the declared range: on both sides of every
+    half step and at the int32 and declared extremes, the C equals the emulation and the emulated
+    inputs are round-half-up of the clamped value, within int16."""
+    d, model, opts = firmware["h1"]
+    ctx = {c["prefix"]: c for c in contexts(model, SystemParams(), opts)}["annmpc_ann_q16"]
+    sh = np.asarray(ctx["in_shift"])
+    imax = np.array([int(v.rstrip("L")) for v in ctx["in_max"]])
+    assert np.all(sh > 0)
+    k = np.arange(-40, 41)[:, None]
+    half = (k << sh) + (1 << (sh - 1))                               # exactly half a step
+    X = np.concatenate([half - 1, half, half + 1, k << sh, [imax, -imax, imax + 1, -imax - 1],
+                        np.full((1, 8), 2**31 - 1), np.full((1, 8), -2**31)]).astype(np.int64)
+    a = ann_gen.fixed_inputs(ctx, X)
+    c = np.clip(X, -imax, imax)
+    assert np.array_equal(a, np.floor(c / 2.0 ** sh + 0.5).astype(np.int64))
+    assert np.array_equal(a[len(k):2 * len(k)], (k + 1) * np.ones((1, 8), dtype=np.int64))   # ties go up
+    assert a.max() <= 32767 and a.min() >= -32768
+    cc = CController(build(d), "annmpc_ann_q16")
+    em = FixedANNReference(ctx)
+    for x in X:
+        assert cc.step_raw([int(v) for v in x]) == em.step(x) and cc.debug() == list(em.last_logits)
+
+
 def _check_extremes(d, ctx, name):
     cc = CController(build(d), "annmpc_mpc_q32")
     em = mpc_gen.FixedMPCEmulator(ctx)
@@ -448,7 +476,7 @@ def test_fixed_tanh_lines_give_the_interpolation_bits(width):
     """The fixed-point table as lines (c + (m a) >> shift) is bit for bit the interpolation
     T[i] + ((T[i + 1] - T[i]) frac) >> shift it replaced, over the whole input range and beyond
     (both clamp sides); c and m fit the table's type and m >= 0 (the q16 product is unsigned)."""
-    ctx = ann_gen.fixed_context(random_model(3), "x", width)
+    ctx = ann_gen.fixed_context(random_model(3), "x", width, tanh="interp")
     sh, zmax = ctx["tanh_shift"], int(ctx["z_max"])
     t = np.asarray(ctx["tanh_int"], dtype=np.int64)
     z = np.arange(-2 * zmax, 2 * zmax, 1 if width == 16 else 4099, dtype=np.int64)
@@ -505,5 +533,9 @@ def test_fixed_direct_tanh_is_one_read_within_half_a_cell(width):
     assert ann_gen.tanh_direct_error() == pytest.approx(np.tanh(2.0 ** -9), rel=1e-3)
     with pytest.raises(ValueError, match="fixed-point tanh"):
         ann_gen.fixed_context(random_model(3), "x", width, tanh="cubic")
-    # the default leaves no trace in the context: manifests from before the option still match
-    assert ctx["fixed_tanh"] == "direct" and "fixed_tanh" not in ann_gen.fixed_context(random_model(3), "x", width)
+    # the interpolation leaves no trace in the context: manifests from before the option still match
+    assert ctx["fixed_tanh"] == "direct" and "fixed_tanh" not in ann_gen.fixed_context(random_model(3), "x", width,
+                                                                                      tanh="interp")
+    # the default, auto: the direct table in q16, the interpolation in q32
+    auto = ann_gen.fixed_context(random_model(3), "x", width)
+    assert auto.get("fixed_tanh", "interp") == ("direct" if width == 16 else "interp")

@@ -25,7 +25,8 @@ SAN_FLAGS = ["-fsanitize=address,undefined,float-cast-overflow,float-divide-by-z
 VARIANTS = {
     "default": (dict(), FirmwareOptions()),
     "delay16_libm_dc_h2": (dict(inputs=16, seed=3), FirmwareOptions(tanh="libm", mpc=MPCOptions(delay_comp=True, horizon=2))),
-    "measured_io_dc": (dict(seed=5, hidden=4), FirmwareOptions(mpc=MPCOptions(delay_comp=True, measured_io=True))),
+    "measured_io_dc": (dict(seed=5, hidden=4), FirmwareOptions(mpc=MPCOptions(delay_comp=True, measured_io=True),
+                                                                fixed_tanh="interp")),    # q16 interp too
     "h3_dc_lambda": (dict(seed=7), FirmwareOptions(mpc=MPCOptions(horizon=3, delay_comp=True, lambda_u=25.0),
                                                   controllers=("annmpc_mpc_f32", "annmpc_mpc_q32"))),
     "h3_lambda_io": (dict(seed=8), FirmwareOptions(mpc=MPCOptions(horizon=3, lambda_u=1e6, measured_io=True),

@@ -83,7 +83,7 @@ def cmd_firmware(a) -> int:
     extra = {"model_file": str(mpath)}
     if X_train is not None and X_train.shape[1] == model.inputs:
         extra["tanh_table_decision_agreement"] = tanh_agreement(model, X_train)
-        if a.fixed_tanh == "direct":
+        if a.fixed_tanh != "interp":             # the q16 ANN's by default
             extra["fixed_tanh_decision_agreement"] = tanh_agreement(model, X_train, "direct")
     if a.margin is None:
         # a hardware network's envelope is its plant's whole operating range (start-ups and load
@@ -123,7 +123,9 @@ def cmd_firmware(a) -> int:
         print(f"  table tanh: max error {manifest['model']['tanh_max_error']:.2e}, decisions equal to exact tanh "
               f"on {100 * manifest['tanh_table_decision_agreement']:.3f} % of the training inputs")
     if "fixed_tanh_decision_agreement" in manifest:
-        print(f"  fixed-point tanh, direct table: max error {manifest['model']['fixed_tanh_max_error']:.2e}, decisions "
+        users = [f"q{w}" for w in (16, 32) if manifest["model"].get(f"fixed_tanh_q{w}", manifest["model"]["fixed_tanh"])
+                 == "direct"]
+        print(f"  fixed-point tanh, direct table ({' and '.join(users)}): max error {manifest['model']['fixed_tanh_max_error']:.2e}, decisions "
               f"equal to exact tanh on {100 * manifest['fixed_tanh_decision_agreement']:.3f} % of the training inputs "
               f"(float64, before rounding to Q15/Q30)")
     if Path(a.out).resolve() == Path(DEFAULT_FIRMWARE).resolve():
@@ -177,10 +179,11 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int_in(0, 2**63 - 1), default=0, help="training seed of the default model (default 0)")
     p.add_argument("--tanh", choices=("table", "libm"), default="table",
                    help="float ANN activation: table + linear interpolation (default) or libm tanhf")
-    p.add_argument("--fixed-tanh", choices=("interp", "direct"), default="interp",
-                   help="fixed-point ANN tanh: interp (default: 256 lines, max error ~1e-4) or direct (one read of "
-                        "a 1,281-entry table, no interpolation: max error ~2e-3, 6 (q16) / 9 (q32) worst-case "
-                        "C28x cycles less per hidden unit)")
+    p.add_argument("--fixed-tanh", choices=("auto", "interp", "direct"), default="auto",
+                   help="fixed-point ANN tanh: interp (256 lines, max error ~1e-4), direct (one read of a "
+                        "1,281-entry table, no interpolation: max error ~2e-3, 6 (q16) / 9 (q32) worst-case C28x "
+                        "cycles less per hidden unit) or auto (default: direct in q16, whose inputs' steps matter "
+                        "more than the table's error, interp in q32)")
     p.add_argument("--margin", type=si_value(lo=0.5, hi=100.0, lo_open=False),
                    help="fixed-point ANN: declared input range = training range x margin, in [0.5, 100] (default 2; "
                         "1.5 for a hardware network, whose training covers its plant's envelope)")

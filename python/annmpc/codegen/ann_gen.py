@@ -41,7 +41,23 @@ QMACL_SHIFT = 32          # q32 products keep their upper 32 bits
 DIRECT_STEP_LOG2 = 8
 DIRECT_RANGE = 5.0
 DIRECT_CELLS = int(DIRECT_RANGE * 2 ** DIRECT_STEP_LOG2)
-FIXED_TANH = ("interp", "direct")
+FIXED_TANH = ("auto", "interp", "direct")
+
+
+def fixed_tanh_for(choice: str, width: int) -> str:
+    """The fixed-point tanh a ``width``-bit ANN gets for the option ``choice``: "auto" (the
+    default) is the direct table in q16 and the interpolation in q32. In q16 the inputs' steps
+    (Q6-Q7 for the paper's and the hardware networks) move a hidden unit's sum far more than the
+    direct table's 2e-3 error, so the one-read table changes few decisions and saves 6 worst-case
+    C28x cycles a hidden unit (measured on the paper's network, `annmpc sil` S1-S50: 0.407 % of the
+    decisions differ from the float design, 0.386 % with the interpolation); in q32 the table is the
+    only error of any size (0.076 % against 0.003 %), for 9 cycles a unit that do not bring the
+    paper's q32 ANN within its goal either (README, fixed point)."""
+    if choice not in FIXED_TANH:
+        raise ValueError(f"fixed-point tanh must be one of {', '.join(FIXED_TANH)}")
+    if choice == "auto":
+        return "direct" if width == 16 else "interp"
+    return choice
 
 
 def pad2(n: int) -> int:
@@ -352,7 +368,9 @@ def _feature_ops(ctx: dict, run, t: str) -> None:
         if t == "f32":
             run(1, **{ld: 1, st: 1})
         else:                                                                    # clamp, into the input's Q
-            run(1, i32_load=2, i32_sat=1, i32_shift=1 if ctx["in_shift"][f["slot"]] else 0, i32_store=1)
+            sh = ctx["in_shift"][f["slot"]]                                     # q16: + half, >> sh
+            run(1, i32_load=2, i32_sat=1, i32_add=1 if sh and ctx["width"] == 16 else 0, i32_shift=1 if sh else 0,
+                i32_store=1)
 
     if ctx["needs_applied"]:
         run(1, i32_load=1, table_lookup=1, ptr_load=1)                           # b1 = B1[s->applied]
@@ -372,14 +390,13 @@ def _feature_ops(ctx: dict, run, t: str) -> None:
 
 
 # ------------------------------------------------------------------ fixed point
-def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0, tanh: str = "interp") -> dict:
-    """``tanh``: "interp" (default: 256 segments over [0, 8], linear interpolation, max error
-    ~1e-4) or "direct" (one read of a 1,281-entry table, no interpolation: max error ~2e-3,
-    cheaper per hidden unit)."""
+def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0, tanh: str = "auto") -> dict:
+    """``tanh``: "interp" (256 segments over [0, 8], linear interpolation, max error ~1e-4),
+    "direct" (one read of a 1,281-entry table, no interpolation: max error ~2e-3, cheaper per
+    hidden unit) or "auto" (default: :func:`fixed_tanh_for`)."""
     if width not in (16, 32):
         raise ValueError("width must be 16 or 32")
-    if tanh not in FIXED_TANH:
-        raise ValueError(f"fixed-point tanh must be one of {', '.join(FIXED_TANH)}")
+    tanh = fixed_tanh_for(tanh, width)
     ctx = _common(model, prefix, "fixed")
     bits = width
     qz, qh = (Q16_Z, Q16_H) if width == 16 else (Q32_Z, Q32_H)
@@ -396,6 +413,8 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0,
     ctx["cont_slots"], ctx["app_slots"] = cont, app
     q_in = qx.copy()                    # Q of each element of the layer's input vector
     b_in = R.copy()                     # and its bound
+    if width == 16:                     # rounded into Q(qx): at most half an LSB beyond the range
+        b_in = b_in + 2.0 ** -(qx + 1)
     layers = []
     for k, (W, b, act) in enumerate(folded_layers(model), start=1):
         L = _layer_frame(k, len(model.layers), W.shape[0], len(cont) if k == 1 else W.shape[1], act)
@@ -514,8 +533,8 @@ def fixed_inputs(ctx: dict, Xint) -> np.ndarray:
     imax = np.array([int(v.rstrip("L")) for v in ctx["in_max"]], dtype=np.int64)
     X = np.clip(X, -imax, imax)
     sh = np.asarray(ctx["in_shift"], dtype=np.int64)
-    if ctx["width"] == 16:
-        return X >> sh
+    if ctx["width"] == 16:                       # to the nearest (ties up): + half an LSB, then floor
+        return (X + np.where(sh > 0, np.int64(1) << np.maximum(sh - 1, 0), 0)) >> sh
     return X << sh
 
 

@@ -28,7 +28,7 @@ C28X_SOURCES = ("annmpc_c28x_dot_q32.asm",)          # hand-written C28x kernels
 @dataclass(frozen=True)
 class FirmwareOptions:
     tanh: str = "table"                 # float ANN activation: table | libm
-    fixed_tanh: str = "interp"          # fixed ANN tanh: interp (256 lines) | direct (one read)
+    fixed_tanh: str = "auto"            # fixed ANN tanh: auto (q16 direct, q32 interp) | interp | direct
     margin: float = 2.0                 # fixed ANN: declared range = training range x margin
     mpc: MPCOptions = MPCOptions()
     v_range: float | None = None        # fixed MPC declared ranges (default mpc_gen.default_ranges)
@@ -189,7 +189,9 @@ def build(model: ANNModel, params: SystemParams, opts: FirmwareOptions = Firmwar
                   "computation_delay": model.computation_delay, "rotation": model.rotation,
                   "tanh": opts.tanh, "tanh_max_error": ann_gen.tanh_table_error(),
                   "fixed_tanh": opts.fixed_tanh,
-                  **({"fixed_tanh_max_error": ann_gen.tanh_direct_error()} if opts.fixed_tanh == "direct" else {})},
+                  "fixed_tanh_q16": ann_gen.fixed_tanh_for(opts.fixed_tanh, 16),
+                  "fixed_tanh_q32": ann_gen.fixed_tanh_for(opts.fixed_tanh, 32),
+                  **({"fixed_tanh_max_error": ann_gen.tanh_direct_error()} if opts.fixed_tanh != "interp" else {})},
         "plant": params.to_dict(), "mpc_options": opts.mpc.to_dict(),
         "controllers": entries, **(extra or {}),
     }

@@ -6,6 +6,14 @@ from pathlib import Path
 
 
 # ---------------------------------------------------------------- helpers
+
+def _fixed_tanh_text(model: dict) -> str:
+    """The fixed-point ANNs' tanh, as the manifest records it (older ones: one option for both)."""
+    q16, q32 = model.get("fixed_tanh_q16"), model.get("fixed_tanh_q32")
+    if q16 is None:
+        return model.get("fixed_tanh", "interp")
+    return q16 if q16 == q32 else f"q16 {q16}, q32 {q32}"
+
 def label(r: dict) -> str:
     base = ("ANN " if r["kind"] == "ann" else "MPC ") + _arith(r)
     if r["kind"] == "fsmpc":
@@ -56,7 +64,7 @@ def render_markdown(d: dict) -> str:
     shape = "-".join(str(x) for x in [model.get("inputs")] + list(model.get("layers") or [model.get("hidden"), 7]))
     L += [f"Firmware `{d['firmware']}` (annmpc {m.get('generator_version')}); model {shape} "
           f"({model.get('profile', 'paper')} profile), tanh {model.get('tanh')} "
-          f"(fixed point: {model.get('fixed_tanh', 'interp')}); plant Ts = {plant.get('Ts', 0) * 1e6:g} us, "
+          f"(fixed point: {_fixed_tanh_text(model)}); plant Ts = {plant.get('Ts', 0) * 1e6:g} us, "
           f"L = {plant.get('L', 0) * 1e3:g} mH, C = {plant.get('C', 0) * 1e6:g} uF, Vdc = {plant.get('Vdc')} V; "
           f"MPC options {m.get('mpc_options')}. Report by {d['generator']}.", ""]
 
