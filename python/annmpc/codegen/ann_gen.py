@@ -51,7 +51,8 @@ def fixed_tanh_for(choice: str, width: int) -> str:
     direct table's 2e-3 error, so the one-read table changes few decisions and saves 6 worst-case
     C28x cycles a hidden unit (measured on the paper's network, `annmpc sil` S1-S50: 0.407 % of the
     decisions differ from the float design, 0.386 % with the interpolation); in q32 the table is the
-    only error of any size (0.076 % against 0.003 %), for 9 cycles a unit that do not bring the
+    only error of any size (S1, S20, RL, S33: 0.065 % of the decisions differ with the direct
+    table, 0.001 % with the lines), for 9 cycles a unit that do not bring the
     paper's q32 ANN within its goal either (README, fixed point)."""
     if choice not in FIXED_TANH:
         raise ValueError(f"fixed-point tanh must be one of {', '.join(FIXED_TANH)}")
