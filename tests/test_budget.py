@@ -61,7 +61,7 @@ def _entries(firmware):
 def test_generator_op_counts_equal_measured_counts(firmware, tmp_path):
     """For every controller: the manifest's ops (ann_gen/mpc_gen float_ops/fixed_ops) equal the
     executed ANNMPC_OPS annotations of the instrumented host build, on every input (the path is
-    data independent here: every tanh interpolates), and so do the const-table reads."""
+    data independent here: the table tanh, interpolating or direct, has no branch), and so do the const-table reads."""
     X = toolchain.default_inputs(24)
     seen = set()
     for var, d, e in _entries(firmware):

@@ -190,6 +190,35 @@ def test_applied_vector_fold_is_the_network(features):
         assert err.max() <= 2.0 ** -(L1["qa"] + 1), (width, err.max())
 
 
+def test_applied_bias_rows_alone_bound_the_sum(tmp_path):
+    """The rows replace the plain bias, which is no vector's row (the switch table has no 000):
+    a network whose switch weights cancel a large bias in every row generates (the plain bias
+    is neither rounded nor stored), and its fixed C equals the emulation at the extremes of the
+    declared input range."""
+    model = random_model(seed=1, hidden=4, features=EXPERT_13)
+    L1 = model.layers[0]
+    L1.W[:, :10] *= 1e-3                 # small measured-input weights
+    L1.W[:, 10:] = 5.0                   # switch-state weights, common mode
+    L1.b[:] = -5.0
+    d = tmp_path / "g"
+    generate(model, SystemParams(), d, FirmwareOptions(mpc=MPCOptions(delay_comp=True)))
+    ctx = {c["prefix"]: c for c in contexts(model, SystemParams(), FirmwareOptions(mpc=MPCOptions(delay_comp=True)))}
+    built = build(d)
+    rng = np.random.default_rng(5)
+    for prefix in ("annmpc_ann_q16", "annmpc_ann_q32"):
+        c = ctx[prefix]
+        assert c["layers"][0]["b_int"] is None and c["layers"][0]["qa"] >= 24, prefix
+        imax = [int(v.rstrip("L")) for v in c["in_max"]]
+        lim = [0] * 8                                   # in[] slots the network does not read: 0
+        for f in c["features"]:
+            if f["src"] == "in":
+                lim[f["index"]] = imax[f["x"]]
+        cc, em = CController(built, prefix), FixedANNReference(c)
+        for _ in range(200):
+            x = [int(s * v) for s, v in zip(rng.choice([-1, 1], 8), lim)]
+            assert cc.step_raw(x) == em.step(x) and cc.debug() == list(em.last_logits), prefix
+
+
 def test_tanh_table_error_is_small_and_reported():
     err = ann_gen.tanh_table_error()
     assert 1e-6 < err < 1.5e-4

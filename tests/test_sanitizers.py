@@ -17,13 +17,15 @@ from annmpc.codegen.firmware import FirmwareOptions, generate  # noqa: E402
 from annmpc.control.mpc import MPCOptions  # noqa: E402
 from annmpc.physics.params import SystemParams  # noqa: E402
 from annmpc.verify.cbuild import read_manifest  # noqa: E402
-from gen_probe import random_model  # noqa: E402
+from gen_probe import EXPERT_13, random_model  # noqa: E402
 
 HERE = Path(__file__).parent
 SAN_FLAGS = ["-fsanitize=address,undefined,float-cast-overflow,float-divide-by-zero",
              "-fno-sanitize-recover=all", "-fno-omit-frame-pointer", "-g", "-O1", "-std=c99"]
 VARIANTS = {
     "default": (dict(), FirmwareOptions()),
+    # the hardware inputs: previous samples in the state, the applied vector's bias rows (B1[s->applied])
+    "hw13_dc": (dict(seed=9, features=EXPERT_13, hidden=6), FirmwareOptions(mpc=MPCOptions(delay_comp=True))),
     "delay16_libm_dc_h2": (dict(inputs=16, seed=3), FirmwareOptions(tanh="libm", mpc=MPCOptions(delay_comp=True, horizon=2))),
     "measured_io_dc": (dict(seed=5, hidden=4), FirmwareOptions(mpc=MPCOptions(delay_comp=True, measured_io=True),
                                                                 fixed_tanh="interp")),    # q16 interp too

@@ -409,6 +409,8 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0,
                 "in_range": [float(r) for r in R], "in_max": [c_int(to_fixed(r, INPUT_Q)) for r in R],
                 "qx": [int(v) for v in qx], "in_shift": [int(INPUT_Q - v) if width == 16 else int(v - INPUT_Q)
                                                         for v in qx]})
+    if width == 16:
+        ctx["input_rounding"] = "nearest"       # + half an LSB, then the shift (floor before Dec 2026)
     ctx["xv"] = "s->x" if ctx["x_in_state"] else ("a0.v" if width == 16 else "a0")
     cont, app = split_inputs(model)
     ctx["cont_slots"], ctx["app_slots"] = cont, app
@@ -440,10 +442,14 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0,
                     qa = min(qa, q_for_bound(col_max[c]) + int(q_in[c]) - QMACL_SHIFT)
         qw = ((qa - q_in) if width == 16 else (qa + QMACL_SHIFT - q_in))[mult]
         w_int = np.stack([to_fixed(W[:, c], int(q), bits) for c, q in zip(mult, qw)], axis=1)
-        b_int = to_fixed(b, qa)
         if k == 1 and app:
+            # the rows replace the plain bias (b alone is no vector's row, and the bound above does
+            # not cover it: it is neither stored nor rounded)
             L["b_app"], L["w_app"] = b, W[:, app]              # float64: the emulation's rows (below)
             L["b_table_int"] = to_fixed(b_rows, qa)
+            b_int = None
+        else:
+            b_int = to_fixed(b, qa)
         L.update({"qa": int(qa), "qw": [int(v) for v in qw], "bound_acc": bz,
                   "w_int": np.pad(w_int, ((0, 0), (0, L["cols_pad"] - L["cols"]))), "b_int": b_int})
         if act in ("tanh", "logsig"):
@@ -456,7 +462,7 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0,
             q_next, b_next = qa, bz
         keep = _skip_zero_rows(L, W, b)
         L["w"] = [[c_int(v, bits) for v in row] for row in L["w_int"][keep]]
-        L["b"] = [c_int(v) for v in L["b_int"][keep]]
+        L["b"] = None if b_int is None else [c_int(v) for v in b_int[keep]]
         if "b_table_int" in L:
             L["b_table"] = [[c_int(v) for v in row[keep]] for row in L["b_table_int"]]
         layers.append(L)
@@ -554,7 +560,10 @@ def fixed_emulate(ctx: dict, Xint):
         term = lambda c: _term(w[:, c], a[..., c:c + 1], ctx["width"])    # noqa: E731
         bias = L["b_int"]
         if L["k"] == 1 and ctx["app_slots"]:                                # the row of B1[applied]
-            S = a_all[..., ctx["app_slots"]] >> np.asarray(ctx["qx"])[ctx["app_slots"]]    # 0 or 1
+            a_app = a_all[..., ctx["app_slots"]]
+            S = a_app >> np.asarray(ctx["qx"])[ctx["app_slots"]]
+            if np.any((S != 0) & (S != 1)) or np.any(a_app != S << np.asarray(ctx["qx"])[ctx["app_slots"]]):
+                raise ValueError("switch-state inputs must be 0 or 1 (in Q16: 0 or 65536)")
             bias = to_fixed(applied_bias(L["b_app"], L["w_app"], S), L["qa"])
         acc = _dot(bias, term, L["cols"], a.shape[:-1] + (L["rows"],))
         if L["act"] in ("tanh", "logsig"):
