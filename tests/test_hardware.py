@@ -204,10 +204,10 @@ def test_parse_loads():
 
 
 def test_default_training_follows_the_horizon():
-    from annmpc.learn.hardware import DEFAULT_HIDDEN, DEFAULT_TRAINING, hardware_spec_from
+    from annmpc.learn.hardware import DEFAULT_TRAINING, hardware_spec_from
     for h in (1, 2, 3):
         spec = hardware_spec_from(P, horizon=h, hidden=None)
-        assert spec.hidden == DEFAULT_HIDDEN[h]
+        assert spec.hidden == DEFAULT_TRAINING[h]["hidden"]
         assert {k: getattr(spec, k) for k in DEFAULT_TRAINING[h]} == DEFAULT_TRAINING[h]
         # the defaults given explicitly are the same network (same cache keys)
         assert hardware_keys(HardwareSpec(P, horizon=h, **DEFAULT_TRAINING[h])) == hardware_keys(spec)

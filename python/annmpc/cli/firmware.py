@@ -80,10 +80,12 @@ def cmd_firmware(a) -> int:
     if model.profile == "hardware":
         # the firmware's FS-MPC is the network's own expert
         mpc = MPCOptions.from_dict({"delay_comp": True, **(model.expert or {})})
+    from ..codegen.ann_gen import fixed_tanh_for
+    direct = [f"q{w}" for w in (16, 32) if fixed_tanh_for(a.fixed_tanh, w) == "direct"]   # q16 by default
     extra = {"model_file": str(mpath)}
     if X_train is not None and X_train.shape[1] == model.inputs:
         extra["tanh_table_decision_agreement"] = tanh_agreement(model, X_train)
-        if a.fixed_tanh != "interp":             # the q16 ANN's by default
+        if direct:
             extra["fixed_tanh_decision_agreement"] = tanh_agreement(model, X_train, "direct")
     if a.margin is None:
         # a hardware network's envelope is its plant's whole operating range (start-ups and load
@@ -123,9 +125,7 @@ def cmd_firmware(a) -> int:
         print(f"  table tanh: max error {manifest['model']['tanh_max_error']:.2e}, decisions equal to exact tanh "
               f"on {100 * manifest['tanh_table_decision_agreement']:.3f} % of the training inputs")
     if "fixed_tanh_decision_agreement" in manifest:
-        users = [f"q{w}" for w in (16, 32) if manifest["model"].get(f"fixed_tanh_q{w}", manifest["model"]["fixed_tanh"])
-                 == "direct"]
-        print(f"  fixed-point tanh, direct table ({' and '.join(users)}): max error {manifest['model']['fixed_tanh_max_error']:.2e}, decisions "
+        print(f"  fixed-point tanh, direct table ({' and '.join(direct)}): max error {manifest['model']['fixed_tanh_max_error']:.2e}, decisions "
               f"equal to exact tanh on {100 * manifest['fixed_tanh_decision_agreement']:.3f} % of the training inputs "
               f"(float64, before rounding to Q15/Q30)")
     if Path(a.out).resolve() == Path(DEFAULT_FIRMWARE).resolve():

@@ -560,9 +560,9 @@ def fixed_emulate(ctx: dict, Xint):
         term = lambda c: _term(w[:, c], a[..., c:c + 1], ctx["width"])    # noqa: E731
         bias = L["b_int"]
         if L["k"] == 1 and ctx["app_slots"]:                                # the row of B1[applied]
-            a_app = a_all[..., ctx["app_slots"]]
-            S = a_app >> np.asarray(ctx["qx"])[ctx["app_slots"]]
-            if np.any((S != 0) & (S != 1)) or np.any(a_app != S << np.asarray(ctx["qx"])[ctx["app_slots"]]):
+            a_app, q_app = a_all[..., ctx["app_slots"]], np.asarray(ctx["qx"])[ctx["app_slots"]]
+            S = a_app >> q_app
+            if np.any((S != 0) & (S != 1)) or np.any(a_app != S << q_app):
                 raise ValueError("switch-state inputs must be 0 or 1 (in Q16: 0 or 65536)")
             bias = to_fixed(applied_bias(L["b_app"], L["w_app"], S), L["qa"])
         acc = _dot(bias, term, L["cols"], a.shape[:-1] + (L["rows"],))

@@ -71,7 +71,6 @@ DEFAULT_TRAINING = {
     2: {"hidden": 11, "targets": "hard", "max_fail": 6, "epochs": 1000, "dagger_rounds": 1},
     3: {"hidden": 12, "targets": "soft", "max_fail": 200, "epochs": 5000, "dagger_rounds": 0},
 }
-DEFAULT_HIDDEN = {h: d["hidden"] for h, d in DEFAULT_TRAINING.items()}
 RUN_T = 0.1                     # s per envelope run (5 cycles at 50 Hz: start-up and steady state)
 # Training targets (--targets): "hard" = the expert's decisions (cross-entropy); "soft" adds the
 # expert's preference among all 7 first vectors: the loss gains SOFT_ALPHA x KL(q || network), q =

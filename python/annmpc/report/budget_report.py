@@ -6,13 +6,13 @@ from pathlib import Path
 
 
 # ---------------------------------------------------------------- helpers
-
 def _fixed_tanh_text(model: dict) -> str:
     """The fixed-point ANNs' tanh, as the manifest records it (older ones: one option for both)."""
     q16, q32 = model.get("fixed_tanh_q16"), model.get("fixed_tanh_q32")
     if q16 is None:
         return model.get("fixed_tanh", "interp")
     return q16 if q16 == q32 else f"q16 {q16}, q32 {q32}"
+
 
 def label(r: dict) -> str:
     base = ("ANN " if r["kind"] == "ann" else "MPC ") + _arith(r)
