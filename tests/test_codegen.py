@@ -519,6 +519,37 @@ def test_fixed_tanh_lines_give_the_interpolation_bits(width):
     assert lines[:, 1].min() >= 0
 
 
+@pytest.mark.parametrize("width", [16, 32])
+def test_fixed_direct_tanh_reads_the_cell_of_the_sum(width):
+    """--fixed-tanh direct: a layer reads the table with its sum as it is, cell = min(|sum|, a_max)
+    >> shift, which is exactly the table's float64 definition (trunc(|z| 256), z = sum / 2^qa,
+    tanh(z / 2) for logsig) and odd (but at 0); no shift into the table's Q first (it rounded negative
+    sums towards the next cell). A layer whose sums cannot reach the last cell clamps at INT32_MAX."""
+    model = random_model(5, hidden=[6, 5], activations=["tanh", "logsig"])
+    small = random_model(5, hidden=[6, 5], activations=["tanh", "logsig"])
+    small.layers[1].W *= 1e-3                           # layer 2's sums stay far below tanh's clamp
+    small.layers[1].b *= 1e-3
+    for m, capped in ((model, False), (small, True)):
+        ctx = ann_gen.fixed_context(m, "x", width, tanh="direct")
+        t = np.asarray(ctx["tanh_table_int"], dtype=np.int64)
+        hid = [L for L in ctx["layers"] if L["act"] in ("tanh", "logsig")]
+        assert hid[0]["a_max"] < 2**31 - 1 and (hid[1]["a_max"] == 2**31 - 1 or not capped)
+        for L in hid:
+            assert L["a_max"] == min(ann_gen.DIRECT_CELLS << L["tanh_shift"], 2**31 - 1)
+            q = L["qa"] + (1 if L["act"] == "logsig" else 0)
+            assert L["tanh_shift"] == min(q - ann_gen.DIRECT_STEP_LOG2, 31)
+            z = np.unique(np.concatenate([np.linspace(-(2**31 - 1), 2**31 - 1, 20001).astype(np.int64),
+                                          np.arange(-70000, 70000, 3), [-(2**31 - 1), 2**31 - 1]]))
+            y = ann_gen._tanh_fixed(z, ctx, L["tanh_shift"], L["a_max"])
+            cell = np.minimum(np.trunc(np.abs(z) / 2.0 ** q * 2 ** ann_gen.DIRECT_STEP_LOG2), ann_gen.DIRECT_CELLS)
+            ty = t[cell.astype(np.int64)]
+            assert np.array_equal(y, np.where(z < 0, -ty, ty))        # tanh(0) reads cell 0: +T[0]
+            nz = z != 0
+            assert np.array_equal(ann_gen._tanh_fixed(-z[nz], ctx, L["tanh_shift"], L["a_max"]), -y[nz])
+        X = np.random.default_rng(1).uniform(m.x_min, m.x_max, (256, len(m.x_min)))
+        ann_gen.fixed_emulate(ctx, np.round(X * 65536).astype(np.int64))   # the bounds hold (no overflow)
+
+
 @pytest.mark.parametrize("tie_wins", [True, False])
 def test_fixed_argmax_first_maximum_wins_on_ties(tmp_path, tie_wins):
     """The fixed-point argmax is a chain of selects: on an exact tie the first maximum wins (as

@@ -29,7 +29,7 @@ import numpy as np
 from ..control import features as feat
 from ..control.ann import N_CLASSES, ANNModel, minmax_gain_offset
 from .opcounts import OpCounts
-from .qformat import INT16_MAX, c_float, c_int, q_for_bound, qmpy32, sat16, shift32, to_fixed
+from .qformat import INT16_MAX, INT32_MAX, c_float, c_int, q_for_bound, qmpy32, sat16, shift32, to_fixed
 
 TANH_RANGE = 8.0          # tanh(8) = 1 - 2.3e-7: beyond it the table returns +-1
 TANH_STEP_LOG2 = 5        # grid step 2^-5 = 1/32
@@ -357,8 +357,8 @@ def float_ops(ctx: dict) -> dict:
                     run(L["rows"], f32_mul=2, f32_add=1)                         # 0.5 + 0.5 tanh(z / 2)
         if not L["last"] and L["rows_pad"] > L["rows"]:
             run(1, f32_store=1)                                                  # zero padding
-    run(1, f32_load=1, f32_mov=1)
-    run(N_CLASSES - 1, f32_load=1, f32_cmp=1, f32_mov=2)                         # argmax (branch-free)
+    run(1, f32_mov=2)                                                            # argmax as the logits come
+    run(N_CLASSES - 1, f32_cmp=1, f32_mov=2)                                     # (branch-free)
     run(1, f32_f2i=1)
     return ops.result()
 
@@ -497,6 +497,17 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0,
         ctx.update({"tanh_cells": DIRECT_CELLS, "tanh_step_log2": DIRECT_STEP_LOG2, "direct_range": DIRECT_RANGE,
                     "tanh_shift": qz - DIRECT_STEP_LOG2})
         ctx["z_max"] = int(DIRECT_CELLS) << ctx["tanh_shift"]
+        # each tanh layer reads the table with its sum as it is: the cell of |sum| is one right shift
+        # of it (the shift into the table's Q and the table's own fused, as |sum| >> shift: the
+        # table's float64 definition, exactly odd), clamped at the last cell (when the sums can reach
+        # it: otherwise INT32_MAX, which |sum| < 2^31 never passes); a shift of 31 already gives cell
+        # 0 for every int32 sum (a larger one would be undefined in C)
+        for L in layers:
+            if L["act"] in ("tanh", "logsig"):
+                L["tanh_shift"] = min(L["sz"] + ctx["tanh_shift"], 31)
+                a_max = int(DIRECT_CELLS) << L["tanh_shift"]
+                L["a_max_cells"] = a_max <= INT32_MAX
+                L["a_max"] = min(a_max, INT32_MAX)
     else:
         ctx["tanh_int"] = in_q(tanh_table_float())
         # the table as lines: segment i holds (c, m) = (T[i] - i m, T[i + 1] - T[i]), so that
@@ -529,13 +540,14 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0,
     return ctx
 
 
-def _tanh_fixed(z, ctx):
+def _tanh_fixed(z, ctx, shift=None, a_max=None):
     """Table tanh on integer z (Q qz) -> Q qh, as the C does it (branch-free): a = min(|z|, z_max)
     (|z| < 2^31 by the sums' bounds), segment idx = a >> shift, y = c + (m a) >> shift; the clamp
-    lands on the last row (tanh(8), slope 0). The direct table: y = T[idx]."""
-    zmax = int(ctx["z_max"])
+    lands on the last row (tanh(8), slope 0). The direct table: y = T[idx]; a layer passes its sum
+    as it is with its own ``shift`` and ``a_max`` (L["tanh_shift"], L["a_max"])."""
+    zmax = int(ctx["z_max"] if a_max is None else a_max)
     a = np.minimum(np.abs(z), zmax)
-    sh = ctx["tanh_shift"]
+    sh = ctx["tanh_shift"] if shift is None else shift
     idx = a >> sh
     if ctx.get("fixed_tanh") == "direct":
         y = np.asarray(ctx["tanh_table_int"], dtype=np.int64)[idx]
@@ -580,7 +592,10 @@ def fixed_emulate(ctx: dict, Xint):
             bias = to_fixed(applied_bias(L["b_app"], L["w_app"], S), L["qa"])
         acc = _dot(bias, term, L["cols"], a.shape[:-1] + (L["rows"],))
         if L["act"] in ("tanh", "logsig"):
-            h = _tanh_fixed(shift32(acc, L["sz"]), ctx)
+            if ctx.get("fixed_tanh") == "direct":
+                h = _tanh_fixed(acc, ctx, L["tanh_shift"], L["a_max"])
+            else:
+                h = _tanh_fixed(shift32(acc, L["sz"]), ctx)
             if L["act"] == "logsig":
                 h = (h + (1 << ctx["qh"])) >> 1
             a = h
@@ -661,8 +676,9 @@ def fixed_ops(ctx: dict) -> dict:
             if not L["last"]:
                 run(r, i32_load=1)                                                # the sum back from y[]
         if L["act"] in ("tanh", "logsig"):
-            run(r, i32_shift=1 if L["sz"] else 0, i32_store=1)                    # >> into the table's Q, store
-            if ctx.get("fixed_tanh") == "direct":
+            direct = ctx.get("fixed_tanh") == "direct"
+            run(r, i32_shift=1 if (L["sz"] and not direct) else 0, i32_store=1)   # >> into the table's Q, store
+            if direct:
                 run(r, i32_min=1, i32_add=2, i32_shift=1, table_lookup=1, i32_cmp=1)  # table_tanh, one read
             else:
                 run(r, i32_min=1, i32_add=3, i32_shift=2 if w16 else 1, table_lookup=1, i32_load=1, i32_cmp=1,
@@ -675,6 +691,10 @@ def fixed_ops(ctx: dict) -> dict:
             run(r, i32_store=1)                                                   # logits (q32: the routine's)
         if not L["last"] and L["rows_pad"] > r:
             run(1, i32_store=1)
-    run(1, i32_load=1, i32_mov=1)
-    run(N_CLASSES - 1, i32_load=1, i32_cmp=1, i32_mov=2)                          # argmax (branch-free)
+    if w16:                                                                       # argmax as the logits come
+        run(1, i32_mov=2)
+        run(N_CLASSES - 1, i32_cmp=1, i32_mov=2)
+    else:                                                                         # argmax over s->logits
+        run(1, i32_load=1, i32_mov=1)
+        run(N_CLASSES - 1, i32_load=1, i32_cmp=1, i32_mov=2)                      # (branch-free)
     return ops.result()

@@ -389,8 +389,12 @@ ASSUMPTIONS = (
     "its table tanh and its argmax are selects, so its step takes one path), counted loops are BANZ/B "
     "loops (no RPTB), callee-saved register spills not counted. Check in the listing that the argmax "
     "is CMPF32 + conditional MOV32 (float) or CMPL + conditional MOVB (MOVB loc16,#8bit,COND: 1 "
-    "cycle, SPRU430) and MAXL (fixed point), no branch (otherwise add up to 7 cycles per logit), and "
-    "that the float table tanh clamps with MAXF32 + MINF32 (its __fsat; a CMPF32 + MOV32 pair instead adds up to 2 cycles per hidden unit).",
+    "cycle, SPRU430) and MAXL (fixed point), no branch (otherwise add up to 7 cycles per logit); the "
+    "float and q16 ANNs compare each logit as it is computed, from the register that holds it (no "
+    "reload: otherwise add 1 (float) or 2 (q16) cycles per logit), q32 reads them from s->logits; "
+    "that the float table tanh clamps with MAXF32 + MINF32 (its __fsat; a CMPF32 + MOV32 pair instead adds up to 2 cycles per hidden unit); "
+    "and that the fixed-point direct-table tanh is inlined with its layer's constants (one shift of "
+    "|sum| by an immediate count gives the cell, no call).",
     "ANN dot products (annmpc_dense.h) as the C28x executes them repeated: RPT || MACF32 (float32) at "
     "f32_mac = [1, 2] cycles per tap, 2 being TI's measured FIR_f32 slope; RPT || DMAC (q16) at 1 cycle "
     "per two taps (FIR16 slope); per row one pointer load (the activations), the accumulator set-up "
