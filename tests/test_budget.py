@@ -231,6 +231,14 @@ def test_budget_cli_writes_report_json_and_chart(firmware, tmp_path):
         assert (n == 0 or w[n] <= hl["limit_cycles"]) and w[n + 1] > hl["limit_cycles"], r["name"]
         assert (n >= hl["hidden"]) == r["estimate"]["goal"]["meets"], r["name"]
     assert "Hidden-layer size within the goal" in report
+    for r in rows:                             # the other reading of SPRU430's N + 2: 1 more per fixed repeat
+        alt, n = r["other_repeat_reading"], r["ops"].get("rpt_setup", 0)
+        if r["arithmetic"] == "float32" or not n:
+            assert alt is None, r["name"]
+        else:
+            assert alt["worst_ram"] == r["estimate"]["ram"]["worst"] + n, r["name"]
+            assert alt["meets"] == (alt["worst_ram"] <= r["estimate"]["goal"]["limit_cycles"])
+    assert any(r["other_repeat_reading"] for r in rows if r["kind"] == "ann") and "other reading" in report
     h3 = [r for r in rows if r["kind"] == "fsmpc" and r["horizon"] == 3]
     assert {r["arithmetic"] for r in h3} == {"float32", "fixed"}
     for r in h3:                               # generated code, compiled and measured like the rest

@@ -432,6 +432,9 @@ MEASURE_ON_BOARD = (
     "Build as in production (same -O level, --fp_mode, code and tables in RAM or flash as you will ship) "
     "and compare with the RAM/flash columns; a variant that differs by more than the best-worst spread "
     "points at an assumption above (no RPTB, inlining, saturation mapping).",
+    "The repeat reading (Verdict): time one row alone, e.g. RPT #15 || DMAC against RPT #7 || DMAC "
+    "between two CpuTimer0 reads; the difference is 8 cycles either way, the intercept tells whether a "
+    "row of N + 1 executions costs N + 2 with its RPT or N + 3.",
 )
 
 
@@ -471,6 +474,25 @@ def hidden_size_limit(ctx: dict, target: dict, h_max: int = HIDDEN_SCAN) -> dict
             "per_unit_worst": (worst[hi] - worst[lo]) / (hi - lo), "worst_by_hidden": worst}
 
 
+# The unsettled reading of SPRU430's "N + 2 cycles for N + 1 executions" for RPT || DMAC / QMACL
+# (f28335.toml, ops.rpt_setup): the model charges the pair, RPT 1 + 1 per execution. Should the
+# N + 2 be the repeated instruction's alone, every fixed-point repeat costs this much more (a board
+# measurement settles it; MACF32's 3 + N is documented as such and is not affected).
+OTHER_REPEAT_READING_EXTRA = 1
+
+
+def other_repeat_reading(row: dict) -> dict | None:
+    """A fixed-point controller's worst case (RAM) under the other reading of the repeats, or None
+    when it repeats no fixed-point MAC (float32, the MPC)."""
+    n = int(row["ops"].get("rpt_setup", 0)) if row["arithmetic"] != "float32" else 0
+    if not n:
+        return None
+    g = row["estimate"]["goal"]
+    w = g["worst_ram"] + OTHER_REPEAT_READING_EXTRA * n
+    return {"repeats": n, "extra_cycles": OTHER_REPEAT_READING_EXTRA * n, "worst_ram": w,
+            "meets": w <= g["limit_cycles"]}
+
+
 def _row_base(entry: dict, variant: str, target: dict) -> dict:
     ctx = entry["context"]
     pseudo = pseudo_counts(ctx)
@@ -481,6 +503,8 @@ def _row_base(entry: dict, variant: str, target: dict) -> dict:
         "arithmetic": entry["arithmetic"], "horizon": ctx.get("horizon"), "variant": variant,
         "ops": dict(entry["ops"]), "rom_reads": pseudo["rom"], "inline_calls": pseudo["inline"],
         "estimate": est,
+        "other_repeat_reading": other_repeat_reading({"ops": entry["ops"], "arithmetic": entry["arithmetic"],
+                                                      "estimate": est}),
         "memory": {"const_bytes": table_bytes(tables), "const_words_c28x": table_bytes(tables) // 2,
                    "tables": [{"name": n, "type": t, "elements": k, "bytes": 2 * C28X_WORDS[t] * k}
                               for n, t, k in tables]},

@@ -91,6 +91,16 @@ def render_markdown(d: dict) -> str:
         L += [""]
     else:
         L += ["Every default variant meets the goal on the worst case with code in RAM.", ""]
+    alt = [r for r in rows if r.get("other_repeat_reading") and r["variant"] == "default"]
+    if alt:
+        L += ["The fixed-point repeats are charged as the reference reads SPRU430 (RPT || DMAC / QMACL: "
+              "N + 2 cycles for N + 1 executions, the RPT included). Should the repeated instruction alone "
+              "take N + 2, each repeat costs 1 more; not settled without a board (How to measure on the board):",
+              "",
+              _table(["controller", "repeats", "worst (RAM)", "other reading", "goal", "then"],
+                     [[label(r), str(r["other_repeat_reading"]["repeats"]), _n(r["estimate"]["ram"]["worst"]),
+                       _n(r["other_repeat_reading"]["worst_ram"]), _n(r["estimate"]["goal"]["limit_cycles"]),
+                       "meets" if r["other_repeat_reading"]["meets"] else "**misses**"] for r in alt]), ""]
     bk = d.get("before_kernels") or {}
     if bk.get("applies"):
         brow = []
