@@ -37,6 +37,7 @@ VARIANTS = {    # options, random_model arguments
                     dict(features=EXPERT_13, hidden=11)),
     "deep_direct": (FirmwareOptions(fixed_tanh="direct"),           # the one-read fixed-point tanh
                     dict(hidden=[12, 9, 6], activations=["tanh", "logsig", "linear"], seed=2)),
+    "no_tanh": (FirmwareOptions(), dict(hidden=[5], activations=["linear"], seed=3)),   # no table emitted
 }
 
 

@@ -372,7 +372,7 @@ def _feature_ops(ctx: dict, run, t: str) -> None:
             run(1, **{ld: 1, st: 1})
         else:                                                                    # clamp, into the input's Q
             sh = ctx["in_shift"][f["slot"]]                                     # q16: + half, >> sh
-            run(1, i32_load=2, i32_sat=1, i32_add=1 if sh and ctx["width"] == 16 else 0, i32_shift=1 if sh else 0,
+            run(1, i32_load=2, i32_sat=1, i32_add=1 if sh and ctx["width"] == 16 else 0, i32_shift=shift_cost(sh),
                 i32_store=1)
 
     if ctx["needs_applied"]:
@@ -475,7 +475,8 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0,
     qz = min([qz] + [L["qa"] for L in layers if L["act"] in ("tanh", "logsig")])
     for L in layers:
         if L["act"] in ("tanh", "logsig"):       # >= 0 by the choice of qz: a plain right shift
-            L["sz"] = int(L["qa"] - qz + (1 if L["act"] == "logsig" else 0))   # logsig: tanh(z / 2)
+            # logsig: tanh(z / 2); at most 31 (a sum >> 31 is already 0 or -1; more is undefined in C)
+            L["sz"] = min(int(L["qa"] - qz + (1 if L["act"] == "logsig" else 0)), 31)
     step = DIRECT_STEP_LOG2 if tanh == "direct" else TANH_STEP_LOG2
     if qz < step + 1:
         raise ValueError(f"a tanh layer's sums need Q{qz}: too coarse for the {tanh} table (the weights or "
@@ -504,7 +505,7 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0,
         # 0 for every int32 sum (a larger one would be undefined in C)
         for L in layers:
             if L["act"] in ("tanh", "logsig"):
-                L["tanh_shift"] = min(L["sz"] + ctx["tanh_shift"], 31)
+                L["tanh_shift"] = direct_shift(L, qz)
                 a_max = int(DIRECT_CELLS) << L["tanh_shift"]
                 L["a_max_cells"] = a_max <= INT32_MAX
                 L["a_max"] = min(a_max, INT32_MAX)
@@ -534,17 +535,26 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0,
         ctx["asm_file"] = f"{prefix}_layers.asm"
         ctx["sum_rows"] = max([L["rows"] for L in layers if not L["last"]], default=0)   # y[] of the step
     ctx["one_h"] = c_int(1 << qh)
+    ctx["shift_imm_max"] = SHIFT_IMM_MAX
     ctx["bound_z"] = max(L["bound_acc"] for L in layers[:-1]) if len(layers) > 1 else 0.0
     ctx["bound_logit"] = layers[-1]["bound_acc"]
     ctx["ops"] = fixed_ops(ctx)
     return ctx
 
 
+def direct_shift(L: dict, qz: int) -> int:
+    """The direct table's cell of a tanh layer's sum is |sum| >> this: into the table's Q (sz) and to
+    cells of 2^-8 at once; at most 31 (an int32 >> 31 already gives cell 0)."""
+    return min(int(L["sz"]) + int(qz) - DIRECT_STEP_LOG2, 31)
+
+
 def _tanh_fixed(z, ctx, shift=None, a_max=None):
     """Table tanh on integer z (Q qz) -> Q qh, as the C does it (branch-free): a = min(|z|, z_max)
     (|z| < 2^31 by the sums' bounds), segment idx = a >> shift, y = c + (m a) >> shift; the clamp
-    lands on the last row (tanh(8), slope 0). The direct table: y = T[idx]; a layer passes its sum
-    as it is with its own ``shift`` and ``a_max`` (L["tanh_shift"], L["a_max"])."""
+    lands on the last row (tanh(8), slope 0). The direct table: y = T[idx]; the generated C passes a
+    layer's sum as it is with the layer's ``shift`` and ``a_max`` (L["tanh_shift"], L["a_max"]); the
+    defaults, ctx["tanh_shift"] and ctx["z_max"], read the table with z in Q qz (the interpolation's
+    C; for the direct table, the table's own view, which tests use)."""
     zmax = int(ctx["z_max"] if a_max is None else a_max)
     a = np.minimum(np.abs(z), zmax)
     sh = ctx["tanh_shift"] if shift is None else shift
@@ -556,6 +566,16 @@ def _tanh_fixed(z, ctx, shift=None, a_max=None):
     c, m = lines[idx, 0], lines[idx, 1]
     y = c + (qmpy32(m, a, sh) if ctx["width"] == 32 else (m * a) >> sh)
     return np.where(z < 0, -y, y)
+
+
+# The C28x shifts ACC by an immediate of 1..16 in one instruction (SFR / LSL ACC,#1..16, SPRU430);
+# a longer shift takes two: two immediates, or MOV T,#k + ASRL / LSLL ACC,T.
+SHIFT_IMM_MAX = 16
+
+
+def shift_cost(k: int) -> int:
+    """i32_shift ops of one 32-bit shift by ``k`` bits (either direction; 0: none, not emitted)."""
+    return 0 if k == 0 else (1 if abs(int(k)) <= SHIFT_IMM_MAX else 2)
 
 
 def fixed_inputs(ctx: dict, Xint) -> np.ndarray:
@@ -677,16 +697,18 @@ def fixed_ops(ctx: dict) -> dict:
                 run(r, i32_load=1)                                                # the sum back from y[]
         if L["act"] in ("tanh", "logsig"):
             direct = ctx.get("fixed_tanh") == "direct"
-            run(r, i32_shift=1 if (L["sz"] and not direct) else 0, i32_store=1)   # >> into the table's Q, store
-            if direct:
-                run(r, i32_min=1, i32_add=2, i32_shift=1, table_lookup=1, i32_cmp=1)  # table_tanh, one read
+            run(r, i32_shift=0 if direct else shift_cost(L["sz"]), i32_store=1)  # >> into the table's Q, store
+            if direct:                                                            # table_tanh, one read
+                run(r, i32_min=1, i32_add=2, i32_shift=shift_cost(direct_shift(L, ctx["qz"])), table_lookup=1,
+                    i32_cmp=1)
             else:
-                run(r, i32_min=1, i32_add=3, i32_shift=2 if w16 else 1, table_lookup=1, i32_load=1, i32_cmp=1,
+                run(r, i32_min=1, i32_add=3, i32_shift=shift_cost(ctx["tanh_shift"]) + (1 if w16 else 0),
+                    table_lookup=1, i32_load=1, i32_cmp=1,
                     **({"q16_mac": 1} if w16 else {"q32_mul": 1}))               # table_tanh
             if L["act"] == "logsig":
                 run(r, i32_add=1, i32_shift=1)
         elif not L["last"]:
-            run(r, i32_shift=1 if L["so"] else 0, i32_sat=1 if (w16 or L["so"] < 0) else 0, i32_store=1)
+            run(r, i32_shift=shift_cost(L["so"]), i32_sat=1 if (w16 or L["so"] < 0) else 0, i32_store=1)
         elif w16:
             run(r, i32_store=1)                                                   # logits (q32: the routine's)
         if not L["last"] and L["rows_pad"] > r:

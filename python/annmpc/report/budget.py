@@ -240,7 +240,9 @@ def const_tables(ctx: dict) -> list:
             r = stored_rows(L)
             rows = 7 if L["k"] == 1 and ctx["needs_applied"] else 1     # one bias row per applied vector
             t += [(f"{pre}W{L['k']}", wt, r * L["cols_pad"]), (f"{pre}B{L['k']}", "float" if f else "int32_t", rows * r)]
-        if not f and ctx.get("fixed_tanh") == "direct":
+        if not any(L["act"] in ("tanh", "logsig") for L in ctx["layers"]):
+            pass                                                        # no table (none emitted)
+        elif not f and ctx.get("fixed_tanh") == "direct":
             t.append(("TANH_TABLE", wt, ctx["tanh_cells"] + 1))        # one value per cell + the clamp
         elif not f or ctx.get("tanh") == "table":
             # (c, m) per segment + the clamp row; the float table covers both signs
@@ -389,12 +391,15 @@ ASSUMPTIONS = (
     "its table tanh and its argmax are selects, so its step takes one path), counted loops are BANZ/B "
     "loops (no RPTB), callee-saved register spills not counted. Check in the listing that the argmax "
     "is CMPF32 + conditional MOV32 (float) or CMPL + conditional MOVB (MOVB loc16,#8bit,COND: 1 "
-    "cycle, SPRU430) and MAXL (fixed point), no branch (otherwise add up to 7 cycles per logit); the "
-    "float and q16 ANNs compare each logit as it is computed, from the register that holds it (no "
-    "reload: otherwise add 1 (float) or 2 (q16) cycles per logit), q32 reads them from s->logits; "
-    "that the float table tanh clamps with MAXF32 + MINF32 (its __fsat; a CMPF32 + MOV32 pair instead adds up to 2 cycles per hidden unit); "
-    "and that the fixed-point direct-table tanh is inlined with its layer's constants (one shift of "
-    "|sum| by an immediate count gives the cell, no call).",
+    "cycle, SPRU430) and MAXL (fixed point), no branch (otherwise add up to 7 cycles per logit). "
+    "The float and q16 ANNs compare each logit as it is computed, from the register that holds it "
+    "(float: CMPF32 and conditional MOV32s, top and the index kept in FPU registers across the rows, "
+    "no spill; q16: CMPL ACC,@top, MOVB and MOVL @top,ACC with a condition, 3 cycles; a MAXL + "
+    "MOVL update of top adds 1 per logit); the q32 ANN reads its logits from s->logits. The float "
+    "table tanh clamps with MAXF32 + MINF32 (its __fsat; a CMPF32 + MOV32 pair instead adds up to 2 "
+    "cycles per hidden unit). The fixed-point direct-table tanh is inlined with its layer's "
+    "constants: the cell is one shift of |sum| by an immediate count (two shifts beyond 16 bits, "
+    "charged so), no call.",
     "ANN dot products (annmpc_dense.h) as the C28x executes them repeated: RPT || MACF32 (float32) at "
     "f32_mac = [1, 2] cycles per tap, 2 being TI's measured FIR_f32 slope; RPT || DMAC (q16) at 1 cycle "
     "per two taps (FIR16 slope); per row one pointer load (the activations), the accumulator set-up "
