@@ -506,9 +506,7 @@ def fixed_context(model: ANNModel, prefix: str, width: int, margin: float = 2.0,
         for L in layers:
             if L["act"] in ("tanh", "logsig"):
                 L["tanh_shift"] = direct_shift(L, qz)
-                a_max = int(DIRECT_CELLS) << L["tanh_shift"]
-                L["a_max_cells"] = a_max <= INT32_MAX
-                L["a_max"] = min(a_max, INT32_MAX)
+                L["a_max"] = min(int(DIRECT_CELLS) << L["tanh_shift"], INT32_MAX)
     else:
         ctx["tanh_int"] = in_q(tanh_table_float())
         # the table as lines: segment i holds (c, m) = (T[i] - i m, T[i + 1] - T[i]), so that

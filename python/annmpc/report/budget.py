@@ -240,11 +240,10 @@ def const_tables(ctx: dict) -> list:
             r = stored_rows(L)
             rows = 7 if L["k"] == 1 and ctx["needs_applied"] else 1     # one bias row per applied vector
             t += [(f"{pre}W{L['k']}", wt, r * L["cols_pad"]), (f"{pre}B{L['k']}", "float" if f else "int32_t", rows * r)]
-        if not any(L["act"] in ("tanh", "logsig") for L in ctx["layers"]):
-            pass                                                        # no table (none emitted)
-        elif not f and ctx.get("fixed_tanh") == "direct":
+        uses_tanh = any(L["act"] in ("tanh", "logsig") for L in ctx["layers"])   # else no table is emitted
+        if uses_tanh and not f and ctx.get("fixed_tanh") == "direct":
             t.append(("TANH_TABLE", wt, ctx["tanh_cells"] + 1))        # one value per cell + the clamp
-        elif not f or ctx.get("tanh") == "table":
+        elif uses_tanh and (not f or ctx.get("tanh") == "table"):
             # (c, m) per segment + the clamp row; the float table covers both signs
             t.append(("TANH_LINE", wt, 2 * ((2 * seg + 1) if f else (seg + 1))))
         return t
@@ -486,16 +485,15 @@ def hidden_size_limit(ctx: dict, target: dict, h_max: int = HIDDEN_SCAN) -> dict
 OTHER_REPEAT_READING_EXTRA = 1
 
 
-def other_repeat_reading(row: dict) -> dict | None:
-    """A fixed-point controller's worst case (RAM) under the other reading of the repeats, or None
-    when it repeats no fixed-point MAC (float32, the MPC)."""
-    n = int(row["ops"].get("rpt_setup", 0)) if row["arithmetic"] != "float32" else 0
+def other_repeat_reading(ops: dict, arithmetic: str, goal: dict) -> dict | None:
+    """A fixed-point controller's worst case (RAM) under the other reading of the repeats, from its
+    ``ops`` and its estimate's ``goal``; None when it repeats no fixed-point MAC (float32, the MPC)."""
+    n = int(ops.get("rpt_setup", 0)) if arithmetic != "float32" else 0
     if not n:
         return None
-    g = row["estimate"]["goal"]
-    w = g["worst_ram"] + OTHER_REPEAT_READING_EXTRA * n
+    w = goal["worst_ram"] + OTHER_REPEAT_READING_EXTRA * n
     return {"repeats": n, "extra_cycles": OTHER_REPEAT_READING_EXTRA * n, "worst_ram": w,
-            "meets": w <= g["limit_cycles"]}
+            "meets": w <= goal["limit_cycles"]}
 
 
 def _row_base(entry: dict, variant: str, target: dict) -> dict:
@@ -508,8 +506,7 @@ def _row_base(entry: dict, variant: str, target: dict) -> dict:
         "arithmetic": entry["arithmetic"], "horizon": ctx.get("horizon"), "variant": variant,
         "ops": dict(entry["ops"]), "rom_reads": pseudo["rom"], "inline_calls": pseudo["inline"],
         "estimate": est,
-        "other_repeat_reading": other_repeat_reading({"ops": entry["ops"], "arithmetic": entry["arithmetic"],
-                                                      "estimate": est}),
+        "other_repeat_reading": other_repeat_reading(entry["ops"], entry["arithmetic"], est["goal"]),
         "memory": {"const_bytes": table_bytes(tables), "const_words_c28x": table_bytes(tables) // 2,
                    "tables": [{"name": n, "type": t, "elements": k, "bytes": 2 * C28X_WORDS[t] * k}
                               for n, t, k in tables]},
