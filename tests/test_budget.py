@@ -178,6 +178,10 @@ def test_calibration_within_20_percent_for_every_claimed_kernel():
             assert c["best"] <= c["published"] <= c["worst"], c["name"]   # still inside the model's spread
             continue
         assert abs(c["error_percent"]) <= 20.0, (c["name"], c["estimate"], c["published"])
+    # the verdict uses the worst column: no TI figure of a claimed kernel, the board-measured ones
+    # included, lies above it
+    assert all(c["published"] <= c["worst"] for c in claimed), [c["name"] for c in claimed if c["published"] > c["worst"]]
+    assert any(c["on_board"] for c in claimed)
     names = {c["name"] for c in cal}
     for name, reason in budget.CALIBRATION_NOT_COVERED.items():
         assert name in names and len(reason) > 40       # an exclusion must exist and say why

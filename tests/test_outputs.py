@@ -351,6 +351,7 @@ def _set(key: str, value: str, table: str):
     (_set("flash_fpu_speed_factor", "0", "memory"), "[memory] flash_fpu_speed_factor"),
     (_set("flash_wait_states", "-5", "memory"), "[memory] flash_wait_states"),
     (_set("published_cycles", "-84", "calibration.fpu_fir_32"), "[calibration.fpu_fir_32] published_cycles"),
+    (_set("on_board", '"yes"', "calibration.fpu_fir_f32_59taps_hw"), "[calibration.fpu_fir_f32_59taps_hw] on_board"),
 ])
 def test_a_nonsense_cost_model_is_refused_naming_the_file_and_field(tmp_path, capsys, edit, field):
     from annmpc.report.budget import load_target, target_path

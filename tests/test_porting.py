@@ -111,7 +111,13 @@ def test_selftest_zero_mismatches_on_host_and_cortex_m4(which, kit, kit_options)
     assert len(rep["results"]) == 2 * len(m["controllers"])
     for r in rep["results"]:
         assert r["steps"] == golden.STEPS and r["first_mismatch"] is None
-        assert r["per_step"]["min"] > 0 and r["unit"] == ("ns" if r["target"] == "host" else "instructions")
+        assert r["unit"] == ("ns" if r["target"] == "host" else "instructions")
+        if r["target"] == "host":
+            # a wall clock quantised to ~10 ns after subtracting the hook's own overhead: the
+            # quickest MPC step (10-20 ns here) can read 0, so only the mean and max are > 0
+            assert r["per_step"]["mean"] > 0 and r["per_step"]["max"] > 0
+        else:
+            assert r["per_step"]["min"] > 0             # instructions executed: exact, never 0
     assert rep["targets"]["cortex-m4"]["fused_multiply_adds"] in (0, None)
 
 

@@ -131,6 +131,8 @@ def check_target(t: dict, path) -> None:
                 raise ConfigError(f"{path}: {field} ops counts {op!r}, which has no [ops.{op}] entry")
             if not (_number(n) and n >= 0):
                 raise bad(f"{field} ops.{op}", "a count >= 0", n)
+        if not isinstance(c.get("on_board", False), bool):
+            raise bad(f"{field} on_board", "true or false (the figure was measured on a board)", c["on_board"])
         if c.get("estimate_basis", "mean") not in BASES:
             raise bad(f"{field} estimate_basis", f"one of {', '.join(BASES)}", c.get("estimate_basis"))
 
@@ -213,7 +215,7 @@ def calibrate(target: dict) -> list:
                     "formula": c.get("formula", ""), "source": c.get("source", ""),
                     "best": cost["best"], "mean": cost["mean"], "worst": cost["worst"], "basis": basis,
                     "estimate": est, "error_percent": err, "within_20": abs(err) <= 20.0 + 1e-9,
-                    "covered": covered, "conflicts_with": c.get("conflicts_with"),
+                    "covered": covered, "on_board": bool(c.get("on_board", False)), "conflicts_with": c.get("conflicts_with"),
                     "reason": CALIBRATION_NOT_COVERED.get(name, "") or (c.get("conflict", "") if abs(err) > 20.0 else "")})
     return out
 

@@ -272,7 +272,10 @@ def render_markdown(d: dict) -> str:
           f"The model applied to the calibration kernels of `{Path(t['cost_model']).name}` (their op counts follow "
           f"TI's code instruction by instruction), estimate on each kernel's stated basis. {n_in} of the "
           f"{len(covered)} kernels the model claims to cover are within +-20 % of TI's figure; "
-          f"{sum(c['within_20'] for c in cal)} of all {len(cal)}. Per-op numbers are not adjusted to pass.", ""]
+          f"{sum(c['within_20'] for c in cal)} of all {len(cal)}. Per-op numbers are not adjusted to pass. "
+          f"TI's figure is at or below the model's worst (the column the verdict uses) for "
+          f"{sum(c['published'] <= c['worst'] for c in covered)} of the {len(covered)} claimed kernels"
+          f"{_hw_note(covered)}.", ""]
     krow = [[c["name"], _n(c["published"]), _n(c["best"], 1), _n(c["mean"], 1), _n(c["worst"], 1), c["basis"],
              f"{c['error_percent']:+.1f} %", "yes" if c["within_20"] else "**no**", "yes" if c["covered"] else "no"]
             for c in cal]
@@ -287,6 +290,16 @@ def render_markdown(d: dict) -> str:
     L += ["## Assumptions", ""] + [f"- {a}" for a in d["assumptions"]] + [""]
     L += ["## How to measure on the board", ""] + [f"- {a}" for a in d["measure_on_board"]] + [""]
     return "\n".join(L)
+
+
+def _hw_note(covered: list) -> str:
+    """The board-measured rows (``on_board = true``) among the claimed kernels, for the sentence
+    on the worst column."""
+    hw = [c for c in covered if c["on_board"]]
+    if not hw:
+        return ""
+    under = sum(c["published"] <= c["worst"] for c in hw)
+    return f", {under} of the {len(hw)} measured on a board among them"
 
 
 # ---------------------------------------------------------------- chart
