@@ -207,12 +207,27 @@ def test_default_training_follows_the_horizon():
     from annmpc.learn.hardware import DEFAULT_TRAINING, hardware_spec_from
     for h in (1, 2, 3):
         spec = hardware_spec_from(P, horizon=h, hidden=None)
-        assert spec.hidden == DEFAULT_TRAINING[h]["hidden"]
-        assert {k: getattr(spec, k) for k in DEFAULT_TRAINING[h]} == DEFAULT_TRAINING[h]
+        assert spec.training["hidden"] == DEFAULT_TRAINING[h]["hidden"]
+        assert spec.training == DEFAULT_TRAINING[h]
         # the defaults given explicitly are the same network (same cache keys)
         assert hardware_keys(HardwareSpec(P, horizon=h, **DEFAULT_TRAINING[h])) == hardware_keys(spec)
-    assert hardware_spec_from(P, horizon=3, hidden=5).hidden == 5
-    assert hardware_spec_from(P, horizon=3, targets="hard", max_fail=6).targets == "hard"
+    assert hardware_spec_from(P, horizon=3, hidden=5).training["hidden"] == 5
+    assert hardware_spec_from(P, horizon=3, targets="hard", max_fail=6).training["targets"] == "hard"
+
+
+def test_replacing_the_horizon_takes_the_new_horizons_defaults():
+    """A spec derived with dataclasses.replace: the settings left out follow the new horizon
+    (before, the old horizon's defaults were filled into the fields and carried over)."""
+    import dataclasses
+
+    from annmpc.learn.hardware import DEFAULT_TRAINING
+    h3 = dataclasses.replace(HardwareSpec(P, horizon=1), horizon=3)
+    assert h3.training == DEFAULT_TRAINING[3] != DEFAULT_TRAINING[1]
+    assert hardware_keys(h3) == hardware_keys(HardwareSpec(P, horizon=3))
+    given = dataclasses.replace(HardwareSpec(P, horizon=1, hidden=9), horizon=3)   # given values stay
+    assert given.training == {**DEFAULT_TRAINING[3], "hidden": 9}
+    with pytest.raises(ConfigError, match="--hidden"):
+        dataclasses.replace(h3, hidden=0)
 
 
 def test_cached_hardware_inputs_are_the_networks_features_of_its_dataset(tmp_path):

@@ -285,8 +285,8 @@ def bench_hardware() -> dict:
             wall = time.perf_counter() - t0
         goal = HARDWARE_ACCURACY_GOAL.get(h)
         out[f"hardware_profile_h{h}_cold"] = {
-            "wall_s": wall, "goal_s": HARDWARE_GOAL_S, "network": f"{len(spec.feature_names)}-{spec.hidden}-7",
-            "dataset_s": rep["dataset_s"], "dagger_rounds": spec.dagger_rounds,
+            "wall_s": wall, "goal_s": HARDWARE_GOAL_S, "network": f"{len(spec.feature_names)}-{spec.training['hidden']}-7",
+            "dataset_s": rep["dataset_s"], "dagger_rounds": spec.training["dagger_rounds"],
             "rounds": [{k: r[k] for k in ("round", "rows", "test_accuracy", "train_s", "rollout_s", "epochs_run")}
                        for r in rep["rounds"]],
             "test_accuracy": rep["test_accuracy"], "accuracy_goal": goal,

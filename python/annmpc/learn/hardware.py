@@ -83,12 +83,16 @@ SOFT_T_REL = 0.25
 
 @dataclass(frozen=True)
 class HardwareSpec:
-    """Everything that determines a hardware network (and so its cache key)."""
+    """Everything that determines a hardware network (and so its cache key).
+
+    The training settings left None (hidden, dagger_rounds, max_fail, epochs, targets) keep None
+    and follow the horizon's DEFAULT_TRAINING: read them resolved from :attr:`training`, so
+    ``dataclasses.replace(spec, horizon=3)`` gets horizon 3's defaults, not horizon 1's."""
     params: SystemParams                 # the firmware's plant; Vref = the rated amplitude
     horizon: int = 1
     lambda_u: float = 0.0
     rated_R: float = DEFAULT_RATED_R
-    # None: the horizon's DEFAULT_TRAINING
+    # None: the horizon's DEFAULT_TRAINING (spec.training holds the resolved values)
     hidden: int | None = None
     dagger_rounds: int | None = None
     seed: int = 0
@@ -106,23 +110,28 @@ class HardwareSpec:
             raise ConfigError(f"--lambda-u must be >= 0, got {self.lambda_u!r}")
         if not (math.isfinite(self.rated_R) and 1e-3 <= self.rated_R <= 1e6):
             raise ConfigError(f"--rated-R must be in [1 mohm, 1 Mohm], got {self.rated_R!r}")
-        for k, v in DEFAULT_TRAINING[self.horizon].items():
-            if getattr(self, k) is None:
-                object.__setattr__(self, k, v)
-        if not (isinstance(self.hidden, int) and 1 <= self.hidden <= 256):
-            raise ConfigError(f"--hidden must be 1..256 for a hardware network, got {self.hidden!r}")
-        if not (isinstance(self.dagger_rounds, int) and 0 <= self.dagger_rounds <= 10):
-            raise ConfigError(f"--dagger-rounds must be 0..10, got {self.dagger_rounds!r}")
-        if not (isinstance(self.max_fail, int) and 1 <= self.max_fail <= 1000):
-            raise ConfigError(f"--max-fail must be 1..1000, got {self.max_fail!r}")
-        if not (isinstance(self.epochs, int) and 1 <= self.epochs <= 100_000):
-            raise ConfigError(f"--epochs must be 1..100000, got {self.epochs!r}")
+        tr = self.training
+        if not (isinstance(tr["hidden"], int) and 1 <= tr["hidden"] <= 256):
+            raise ConfigError(f"--hidden must be 1..256 for a hardware network, got {tr['hidden']!r}")
+        if not (isinstance(tr["dagger_rounds"], int) and 0 <= tr["dagger_rounds"] <= 10):
+            raise ConfigError(f"--dagger-rounds must be 0..10, got {tr['dagger_rounds']!r}")
+        if not (isinstance(tr["max_fail"], int) and 1 <= tr["max_fail"] <= 1000):
+            raise ConfigError(f"--max-fail must be 1..1000, got {tr['max_fail']!r}")
+        if not (isinstance(tr["epochs"], int) and 1 <= tr["epochs"] <= 100_000):
+            raise ConfigError(f"--epochs must be 1..100000, got {tr['epochs']!r}")
         if not 0.04 <= self.t_run <= 2.0:
             raise ConfigError(f"envelope runs must last 0.04..2 s, got {self.t_run!r}")
-        if self.targets not in TARGETS:
-            raise ConfigError(f"--targets must be one of {', '.join(TARGETS)}, got {self.targets!r}")
+        if tr["targets"] not in TARGETS:
+            raise ConfigError(f"--targets must be one of {', '.join(TARGETS)}, got {tr['targets']!r}")
         if self.features not in FEATURE_SETS:
             raise ConfigError(f"--features must be one of {', '.join(FEATURE_SETS)}, got {self.features!r}")
+
+    @property
+    def training(self) -> dict:
+        """The training settings, resolved: each one given, or else the horizon's default
+        (DEFAULT_TRAINING's keys: hidden, targets, max_fail, epochs, dagger_rounds)."""
+        return {k: (v if getattr(self, k) is None else getattr(self, k))
+                for k, v in DEFAULT_TRAINING[self.horizon].items()}
 
     @property
     def feature_names(self) -> tuple:
@@ -137,6 +146,7 @@ class HardwareSpec:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["params"] = self.params.to_dict()
+        d.update(self.training)             # resolved: a default given or left out is one network
         return d
 
     def dataset_key(self) -> dict:
@@ -277,7 +287,7 @@ def expert_dataset(spec: HardwareSpec, *, workers: int = 2, progress: bool = Fal
 
 def train_hardware(spec: HardwareSpec, *, workers: int = 2, progress: bool = False, log=None, dataset=None,
                    dataset_s: float | None = None):
-    """Expert data over the envelope, then ``spec.dagger_rounds`` DAgger rounds; returns
+    """Expert data over the envelope, then ``spec.training["dagger_rounds"]`` DAgger rounds; returns
     (ANNModel with its profile, expert, plant and provenance in place, report dict). ``dataset``:
     the expert's dataset (:func:`expert_dataset`) if already built, with the time it took in
     ``dataset_s`` (the pipeline caches it)."""
@@ -293,8 +303,9 @@ def train_hardware(spec: HardwareSpec, *, workers: int = 2, progress: bool = Fal
         dataset_s = time.perf_counter() - t0
     expert_ds = dataset.select(spec.feature_names)
     tr_c, va_c, te_c = split_conditions(len(conds), spec.seed)
-    soft = spec.targets == "soft"
-    cfg = TrainConfig(hidden=spec.hidden, seed=spec.seed, max_fail=spec.max_fail, epochs=spec.epochs,
+    trs = spec.training
+    soft = trs["targets"] == "soft"
+    cfg = TrainConfig(hidden=trs["hidden"], seed=spec.seed, max_fail=trs["max_fail"], epochs=trs["epochs"],
                       soft_alpha=SOFT_ALPHA if soft else 0.0)
     rounds = []
     X, y, cid, t = expert_ds.X, expert_ds.y, expert_ds.cond_id, expert_ds.t
@@ -303,7 +314,7 @@ def train_hardware(spec: HardwareSpec, *, workers: int = 2, progress: bool = Fal
     model = None
     checks = _check_conditions(conds)
     expert_thd = {name: _closed_loop_thd(c, FSMPC(c.params, spec.expert()), w) for name, c, w in checks}
-    for r in range(spec.dagger_rounds + 1):
+    for r in range(trs["dagger_rounds"] + 1):
         if r > 0:
             tr0 = time.perf_counter()
             Xs, ys, cs, ts = [], [], [], []
@@ -329,7 +340,7 @@ def train_hardware(spec: HardwareSpec, *, workers: int = 2, progress: bool = Fal
         split = (np.flatnonzero(np.isin(cid, tr_c)), np.flatnonzero(np.isin(cid, va_c)),
                  np.flatnonzero(np.isin(cid, te_c) & (origin == 0)))      # test: the expert's own trajectories
         q, T = soft_targets(J1, split[0]) if soft else (None, None)
-        say(f"train: round {r}: {len(split[0]):,} training rows ({spec.hidden} hidden units, SCG"
+        say(f"train: round {r}: {len(split[0]):,} training rows ({trs['hidden']} hidden units, SCG"
             + (f", soft targets T = {T:.3g} V^2" if soft else "") + ") ...")
         res = train(ds, cfg, split=split, progress=progress, soft=q)
         model = res.model
