@@ -115,7 +115,8 @@ def test_selftest_zero_mismatches_on_host_and_cortex_m4(which, kit, kit_options)
         if r["target"] == "host":
             # a wall clock quantised to ~10 ns after subtracting the hook's own overhead: the
             # quickest MPC step (10-20 ns here) can read 0, so only the mean and max are > 0
-            assert r["per_step"]["mean"] > 0 and r["per_step"]["max"] > 0
+            ps = r["per_step"]
+            assert ps["min"] <= ps["mean"] <= ps["max"] and ps["mean"] > 0 and ps["max"] > 0
         else:
             assert r["per_step"]["min"] > 0             # instructions executed: exact, never 0
     assert rep["targets"]["cortex-m4"]["fused_multiply_adds"] in (0, None)

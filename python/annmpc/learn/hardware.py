@@ -87,7 +87,9 @@ class HardwareSpec:
 
     The training settings left None (hidden, dagger_rounds, max_fail, epochs, targets) keep None
     and follow the horizon's DEFAULT_TRAINING: read them resolved from :attr:`training`, so
-    ``dataclasses.replace(spec, horizon=3)`` gets horizon 3's defaults, not horizon 1's."""
+    ``dataclasses.replace(spec, horizon=3)`` gets horizon 3's defaults, not horizon 1's. Two specs
+    are the same network when their ``to_dict()`` (the cache key's input) are equal; ``==`` compares
+    the fields as given, so a default left out and the same value given compare unequal."""
     params: SystemParams                 # the firmware's plant; Vref = the rated amplitude
     horizon: int = 1
     lambda_u: float = 0.0
