@@ -249,7 +249,8 @@ def test_budget_cli_writes_report_json_and_chart(firmware, tmp_path):
         assert r["ops_check"]["equal"] and r["ops_check"]["steps"] > 0 and r["memory"]["state_bytes_host"] > 4 * 343
     assert "extrapolat" not in report.lower() and "extrapolat" not in json.dumps(data).lower()
     p = run_cli("budget", "--firmware", tmp_path / "nowhere", "--out", out, check=False)
-    assert p.returncode == 2 and "make firmware" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    assert p.returncode == 2 and f"annmpc firmware --out {tmp_path / 'nowhere'}`" in p.stderr \
+        and len(p.stderr.strip().splitlines()) == 1
 
 
 def test_cortex_m4_libm_variant_is_skipped_with_a_reason(firmware, tmp_path):

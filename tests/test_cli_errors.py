@@ -171,7 +171,7 @@ def test_values_with_a_unit_or_a_minus_sign_reach_every_command():
 
 def test_sil_reports_a_negative_model_l_with_its_range(tmp_path):
     p = run_cli("sil", "--firmware", tmp_path, "--model-L", "-3m", check=False)
-    _one_line_error(p, "annmpc sil: error: --model-L must be in (0, 1], got -0.003")
+    _one_line_error(p, "annmpc sil: error: --model-L must be in [1e-06, 1] H (the plant's range), got -0.003")
 
 
 def test_sweep_mismatch_needs_monte_carlo(tmp_path):
@@ -238,3 +238,30 @@ def test_a_closed_stdout_ends_a_command_quietly():
               "sys.exit(c.main([]))\n")
     p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     assert p.returncode == 141 and p.stderr == "", p.stderr
+
+
+@pytest.mark.parametrize("args, needles", [
+    (("firmware", "--load", "open"), ("--load: the generated controllers do not depend on the load",)),
+    (("firmware", "--case", "S1", "--R", "5", "--R-nl", "40"), ("--R, --R-nl: the generated controllers",)),
+    (("simulate", "--save", ""), ("argument --save: an empty value",)),
+    (("train", "--paper-dataset", "{tmp}", "--epochs", "0"), ("--epochs: must be an integer in 1..",)),
+    (("budget", "--target", "{readme}"), ("a cost model is a .toml file or the name of a shipped one (f28335)",)),
+    (("budget", "--target", "f2833"), ("--target f2833: a cost model is a .toml file",)),
+    (("sil", "--model-L", "1n"), ("--model-L must be in [1e-06, 1] H",)),
+])
+def test_options_that_would_be_ignored_or_misread_are_refused(tmp_path, args, needles):
+    out = tmp_path / "out"
+    where = {"tmp": tmp_path, "readme": ROOT / "README.md"}
+    extra = ("--out", out) if args[0] in ("firmware", "budget") else ()
+    p = run_cli(*(a.format(**where) for a in args), *extra, check=False)
+    _one_line_error(p, *needles)
+    assert not out.exists()
+    assert "--load" not in run_cli("firmware", "--help").stdout      # not offered where it does nothing
+
+
+def test_a_corrupt_manifest_says_where_and_how_to_regenerate(tmp_path):
+    (tmp_path / "manifest.json").write_text('{"schema": "annmpc.manifest/1", "bad')
+    for cmd in (("budget", "--firmware", tmp_path, "--out", tmp_path / "b"), ("selftest", "--firmware", tmp_path)):
+        p = run_cli(*cmd, check=False)
+        _one_line_error(p, f"{tmp_path / 'manifest.json'} is not valid JSON (line 1, column",
+                        f"regenerate with `annmpc firmware --out {tmp_path}` (with the options")

@@ -210,6 +210,50 @@ def test_outputs_are_checked_before_the_work(tmp_path, capsys, model_file, args,
     assert _tree(tmp_path) == before                       # nothing written, no cache, no temporary file
 
 
+@pytest.fixture
+def unwritable(tmp_path):
+    """A folder this process cannot create files in: a read-only folder (chmod 500) for a normal
+    user; as root (who ignores permissions), /proc, where no file can be created."""
+    import os
+    import tempfile
+    if os.geteuid() != 0:
+        d = tmp_path / "ro"
+        d.mkdir()
+        d.chmod(0o500)
+        yield d
+        d.chmod(0o700)
+        return
+    if not Path("/proc").is_dir():
+        pytest.skip("running as root and no /proc to stand for a folder that cannot be written")
+    try:
+        fd, name = tempfile.mkstemp(dir="/proc")
+    except OSError:
+        yield Path("/proc")
+        return
+    os.close(fd)
+    os.unlink(name)
+    pytest.skip("/proc accepts files here: nothing stands for a folder that cannot be written")
+
+
+@pytest.mark.parametrize("args", [
+    ("simulate", "--t-end", "0.11", "--save", "{ro}/w.npz"),
+    ("simulate", "--t-end", "0.11", "--plot", "{ro}/sub/w.png"),
+    ("dataset", "--conditions", "{conds}", "--workers", "1", "--out", "{ro}/d.npz"),
+    ("train", "--dataset", "{nowhere}", "--out", "{tmp}/m.json", "--plot", "{ro}/c.png"),
+    ("firmware", "--model", "{model}", "--out", "{ro}/fw"),
+    ("budget", "--firmware", "{nowhere}", "--out", "{ro}/b"),
+])
+def test_an_output_folder_that_cannot_be_written_is_refused_before_the_work(tmp_path, capsys, model_file,
+                                                                            unwritable, args):
+    conds = tmp_path / "c.toml"
+    conds.write_text(CONDS)
+    where = {"ro": unwritable, "conds": conds, "model": model_file, "nowhere": tmp_path / "nowhere", "tmp": tmp_path}
+    before = _tree(tmp_path)
+    rc, err = _main(capsys, *(a.format(**where) for a in args))
+    _one_line_error(rc, err, f"cannot write in {unwritable}")
+    assert _tree(tmp_path) == before                       # in particular no m.json beside a failed plot
+
+
 def test_writers_fail_in_one_line(tmp_path):
     from annmpc.fileio import write_json, write_text
     from annmpc.report.plots import waveforms

@@ -334,7 +334,7 @@ def test_cli_sil_table(fw_dir):
 
 
 @pytest.mark.parametrize("args,msg", [
-    (["--firmware", "/nonexistent/dir"], "make firmware"),
+    (["--firmware", "/nonexistent/dir"], "run `annmpc firmware --out /nonexistent/dir` first"),
     (["--cases", "S99"], "unknown case"),
     (["--controllers", "nope"], "unknown controller"),
     (["--controllers", "ann_f32", "--model-L", "2m"], "MPC controllers only"),

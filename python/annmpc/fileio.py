@@ -20,22 +20,49 @@ from pathlib import Path
 from .errors import ConfigError
 
 MANIFEST_SCHEMA = "annmpc.manifest/1"           # what a generated folder's manifest.json says it is
+DEFAULT_FIRMWARE = Path("firmware_c") / "generated"      # what `make firmware` writes and the checks read
 # The formats matplotlib (Agg) writes, picked by the file name's extension.
 PLOT_FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff")
 
 
 # ---------------------------------------------------------------- output paths, checked before the work
+def regenerate_hint(folder) -> str:
+    """How to (re)generate the firmware folder ``folder``: `make firmware` for the default one,
+    else the annmpc command that writes that folder."""
+    if Path(os.path.abspath(folder)) == Path(os.path.abspath(DEFAULT_FIRMWARE)):
+        return "`make firmware`"
+    again = " (with the options it was generated with)" if (Path(folder) / "manifest.json").exists() else ""
+    return f"`annmpc firmware --out {folder}`{again}"
+
+
 def _name(path, flag: str) -> str:
     return f"{flag} {path}" if flag else str(path)
 
 
 def _creatable(folder: Path, name: str) -> None:
-    """``folder`` is a directory or can be made: its nearest existing ancestor is a directory."""
+    """``folder`` is a directory or can be made: its nearest existing ancestor is a directory this
+    process may write into (permissions, a read-only file system), checked before the work."""
     q = Path(folder)
     while not os.path.lexists(q) and q != q.parent:
         q = q.parent
     if os.path.lexists(q) and not q.is_dir():
         raise ConfigError(f"{name}: {q} is a file, not a folder")
+    if os.path.isdir(q):
+        _probe_write(q, name)
+
+
+def _probe_write(folder: Path, name: str) -> None:
+    """Create and remove an empty file in ``folder``: the one test that sees every reason a write
+    fails (permissions, root on a pseudo file system such as /sys, a read-only mount, quotas of
+    inodes), before the work instead of after it."""
+    import tempfile
+    try:
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".annmpc-write-check-")
+    except OSError as e:
+        raise ConfigError(f"{name}: cannot write in {folder}: {e.strerror or e}") from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(tmp)
 
 
 def _annmpc_manifest(folder: Path) -> dict | None:

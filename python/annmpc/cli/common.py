@@ -11,13 +11,12 @@ import sys
 from pathlib import Path
 
 from ..errors import ConfigError
-from ..fileio import jsonable
+from ..fileio import DEFAULT_FIRMWARE, jsonable
 from ..physics.loads import RECT_LS_DEFAULT, RECT_RS_DEFAULT, RL, OpenCircuit, Rectifier, Resistive
 from ..physics.params import RANGES as PARAM_RANGES
 from ..physics.params import SystemParams
 from ..physics.units import parse_si
 
-DEFAULT_FIRMWARE = Path("firmware_c") / "generated"      # what `make firmware` writes and the checks read
 DEFAULT_CACHE = Path("build") / "cache"                   # datasets and models, by content key
 
 
@@ -55,6 +54,9 @@ class CommandParser(Parser):
         ns, extras = super().parse_known_args(args, namespace)
         if extras:
             self.error(f"unrecognized arguments: {' '.join(extras)}")
+        for act in self._actions:               # '--save ""' would otherwise read as "not given"
+            if act.option_strings and getattr(ns, act.dest, None) == "" and act.default != "":
+                self.error(f"argument {act.option_strings[-1]}: an empty value")
         return ns, extras
 
     def _unknown_options(self, args) -> list:
@@ -122,12 +124,32 @@ def comma_list(text) -> list:
     return [x.strip() for x in str(text).split(",") if x.strip()]
 
 
+def a_or_an(word: str) -> str:
+    """'an open', 'a resistive': the word with its indefinite article."""
+    return f"{'an' if word[:1].lower() in 'aeiou' else 'a'} {word}"
+
+
 def print_json(obj) -> None:
     print(json.dumps(jsonable(obj), indent=2))
 
 
-def add_plant_args(p: argparse.ArgumentParser, *, with_case: bool = True) -> None:
+# The options that choose the load: (flag, attribute).
+LOAD_OPTIONS = (("--load", "load"), ("--R", "R"), ("--L-load", "L_load"), ("--R-nl", "R_nl"), ("--C-nl", "C_nl"),
+                ("--R-s", "R_s"), ("--L-s", "L_s"))
+
+
+def refuse_load_options(a, why: str) -> None:
+    """A one-line error when a command that does not use the load was given a load option."""
+    given = [f for f, dest in LOAD_OPTIONS if getattr(a, dest, None) is not None]
+    if given:
+        raise UsageError(f"{', '.join(given)}: {why}")
+
+
+def add_plant_args(p: argparse.ArgumentParser, *, with_case: bool = True, with_load: bool = True) -> None:
+    """The plant options; ``with_load=False``: the load options are still parsed (so that
+    :func:`refuse_load_options` can say why they do not apply) but not offered in --help."""
     g = p.add_argument_group("operating point (SI units; SI prefixes and the unit accepted: 25u, 25us, 2.5m, 3k)")
+    hide = (lambda text: text) if with_load else (lambda text: argparse.SUPPRESS)
     if with_case:
         g.add_argument("--case", help="start from a named case: S1..S50 (Table III) or T1..T70 (training); "
                                       "explicit options below override its values")
@@ -142,18 +164,18 @@ def add_plant_args(p: argparse.ArgumentParser, *, with_case: bool = True) -> Non
                    help="reference rotation: positive sequence (default) or the paper data's "
                         "(vref_alpha = Vref sin wt, vref_beta = Vref cos wt)")
     g.add_argument("--load", choices=("resistive", "open", "rl", "rectifier"),
-                   help="load type (default resistive, or the case's)")
+                   help=hide("load type (default resistive, or the case's)"))
     g.add_argument("--R", type=_field("R", Resistive.RANGES),
-                   help="load resistance [ohm] (resistive, rl; default 10)")
-    g.add_argument("--L-load", dest="L_load", type=_field("L_load", RL.RANGES), help="load inductance [H] (rl)")
+                   help=hide("load resistance [ohm] (resistive, rl; default 10)"))
+    g.add_argument("--L-load", dest="L_load", type=_field("L_load", RL.RANGES), help=hide("load inductance [H] (rl)"))
     g.add_argument("--R-nl", dest="R_nl", type=_field("R_nl", Rectifier.RANGES),
-                   help="rectifier DC-side resistance [ohm]")
+                   help=hide("rectifier DC-side resistance [ohm]"))
     g.add_argument("--C-nl", dest="C_nl", type=_field("C_nl", Rectifier.RANGES),
-                   help="rectifier DC-side capacitance [F]")
+                   help=hide("rectifier DC-side capacitance [F]"))
     g.add_argument("--R-s", dest="R_s", type=_field("R_s", Rectifier.RANGES),
-                   help=f"rectifier AC-side series resistance [ohm] (default {RECT_RS_DEFAULT:g})")
+                   help=hide(f"rectifier AC-side series resistance [ohm] (default {RECT_RS_DEFAULT:g})"))
     g.add_argument("--L-s", dest="L_s", type=_field("L_s", Rectifier.RANGES),
-                   help=f"rectifier AC-side series inductance [H] (default {RECT_LS_DEFAULT:g})")
+                   help=hide(f"rectifier AC-side series inductance [H] (default {RECT_LS_DEFAULT:g})"))
 
 
 def plant_from_args(a, *, default_rotation: str | None = None):
@@ -197,7 +219,7 @@ def plant_from_args(a, *, default_rotation: str | None = None):
                              ("--R-s", a.R_s, ("rectifier",)), ("--L-s", a.L_s, ("rectifier",)),
                              ("--L-load", a.L_load, ("rl",)), ("--R", a.R, ("resistive", "rl"))):
         if val is not None and load.kind not in kinds:
-            raise UsageError(f"{flag} does not apply to a {load.kind} load")
+            raise UsageError(f"{flag} does not apply to {a_or_an(load.kind)} load")
     return params, load, case, t_end
 
 

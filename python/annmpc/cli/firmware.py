@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import ConfigError
-from .common import (DEFAULT_CACHE, DEFAULT_FIRMWARE, UsageError, add_mpc_args, add_plant_args, int_in,
-                     mpc_options_from_args, plant_from_args, print_json, si_value)
+from .common import (DEFAULT_CACHE, DEFAULT_FIRMWARE, UsageError, a_or_an, add_mpc_args, add_plant_args, int_in,
+                     mpc_options_from_args, plant_from_args, print_json, refuse_load_options, si_value)
 
 PAPER_MARGIN = 2.0           # fixed-point ANN: declared input range = training range x margin
 HARDWARE_MARGIN = 1.5
@@ -43,6 +43,8 @@ def cmd_firmware(a) -> int:
     from ..control.mpc import MPCOptions
     from ..fileio import check_generated_dir, check_out_dir
     from ..verify.golden import generate_firmware
+    refuse_load_options(a, "the generated controllers do not depend on the load (a --case's load is ignored "
+                           "too; the hardware profile's envelope is set by --rated-R)")
     check_generated_dir(a.out, "--out")           # never replace a folder of the user's, before any work
     check_out_dir(a.cache, "--cache")
     params, _load, _case, _t = plant_from_args(a)
@@ -74,8 +76,10 @@ def cmd_firmware(a) -> int:
         X_train = ds.X
     model, sha = load_model_file(mpath)
     check_use(model, params, where=str(mpath))
+    from ..codegen.ann_gen import check_float32
+    check_float32(model, a.tanh, where=f"model {mpath}")     # the float C's constants, before any work
     if a.profile == "hardware" and model.profile != "hardware":
-        raise UsageError(f"{mpath} is a {model.profile} network, not a hardware one (drop --profile hardware)")
+        raise UsageError(f"{mpath} is {a_or_an(model.profile)} network, not a hardware one (drop --profile hardware)")
     mpc = mpc_options_from_args(a)
     if model.profile == "hardware":
         # the firmware's FS-MPC is the network's own expert
@@ -193,7 +197,7 @@ def register(sub) -> None:
                    help="fixed-point MPC: declared |v| range [V], at least 2/3 Vdc, the longest inverter vector (default Vdc)")
     p.add_argument("--i-range", type=si_value("A", lo=0.0),
                    help="fixed-point MPC: declared |i| range [A], > 0 (default 4 Vdc sqrt(C/L))")
-    add_plant_args(p)
+    add_plant_args(p, with_load=False)
     add_mpc_args(p)
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=cmd_firmware)

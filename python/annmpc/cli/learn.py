@@ -168,7 +168,7 @@ def register(sub) -> None:
     n.add_argument("--optimizer", choices=("scg", "adam", "lbfgs"), default="scg",
                    help="scg (default; full batch, one iteration per epoch), adam (minibatches), lbfgs (full batch, "
                         "up to 20 iterations per epoch)")
-    n.add_argument("--epochs", type=int_in(0, 1_000_000), default=1000, help="maximum epochs (default 1000)")
+    n.add_argument("--epochs", type=int_in(1, 1_000_000), default=1000, help="maximum epochs (default 1000)")
     n.add_argument("--max-fail", type=int_in(1, 1_000_000), default=6, help="stop after this many validation failures (default 6)")
     n.add_argument("--min-grad", type=_nonneg_float, default=1e-6, help="stop below this gradient norm (default 1e-6)")
     n.add_argument("--sigma", type=_pos_float, default=5e-5, help="SCG sigma (default 5e-5)")

@@ -19,6 +19,13 @@ def _add_engine_args(p) -> None:
                    help="run the tasks on a Dask distributed cluster (tcp://host:8786) instead")
 
 
+def _check_scheduler(a) -> None:
+    """With --dask-scheduler: the scheduler answers, checked before any work (training, C)."""
+    if a.dask_scheduler:
+        from ..report.sweep import check_scheduler
+        check_scheduler(a.dask_scheduler)
+
+
 def cmd_reproduce(a) -> int:
     from ..learn.pipeline import ensure_model
     from ..physics.conditions import parse_case_list
@@ -36,6 +43,7 @@ def cmd_reproduce(a) -> int:
     check_outputs(Path(a.out), cases, controllers, waveforms)
     from ..fileio import check_out_dir
     check_out_dir(a.cache, "--cache")
+    _check_scheduler(a)
     quiet = a.json
     models = {}
     cache = Path(a.cache)
@@ -112,6 +120,7 @@ def cmd_sweep(a) -> int:
             if c.params.rotation != model.rotation:
                 print(f"warning: condition {c.name}: rotation {c.params.rotation} is not the one the network was "
                       f"trained on ({model.rotation})", file=sys.stderr)
+    _check_scheduler(a)
     rng = np.random.default_rng(a.seed)
     tasks = []
     for c in conds:

@@ -165,10 +165,11 @@ def register(sub) -> None:
     s.set_defaults(func=cmd_simulate)
 
     v = sub.add_parser("verify-expert", help="recompute the published labels from their features",
-                       description="Run the FS-MPC expert on the features of the paper's 70 published samples "
-                                   "and report how many labels it reproduces.")
+                       description="Run the FS-MPC expert on the features of every column of the paper's published "
+                                   "dataset (its 70 Sample files, 247,820 labelled steps) and report how many "
+                                   "labels it reproduces.")
     v.add_argument("--paper-dataset", required=True, metavar="DIR",
                    help="folder with Input_8Features/ and Targets-8inputs/")
     add_mpc_args(v)
-    v.add_argument("--json", action="store_true")
+    v.add_argument("--json", action="store_true", help="print the result as JSON")
     v.set_defaults(func=cmd_verify_expert)

@@ -27,9 +27,11 @@ from collections import Counter
 import numpy as np
 
 from ..control import features as feat
-from ..control.ann import N_CLASSES, ANNModel, minmax_gain_offset
+from ..control.ann import CLASSES, N_CLASSES, ANNModel, minmax_gain_offset
+from ..errors import ConfigError
 from .opcounts import OpCounts
-from .qformat import INT16_MAX, INT32_MAX, c_float, c_int, q_for_bound, qmpy32, sat16, shift32, to_fixed
+from .qformat import (FLOAT32_LIMIT, INT16_MAX, INT32_MAX, c_float, c_int, float32_fits, q_for_bound, qmpy32, sat16,
+                      shift32, to_fixed)
 
 TANH_RANGE = 8.0          # tanh(8) = 1 - 2.3e-7: beyond it the table returns +-1
 TANH_STEP_LOG2 = 5        # grid step 2^-5 = 1/32
@@ -264,9 +266,47 @@ def _pad_rows(W: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ float32
+def check_float32(model: ANNModel, tanh: str = "table", where: str = "model") -> None:
+    """Refuse a network whose float C would need a constant float32 cannot hold (|x| above
+    3.4e38, :func:`qformat.c_float`'s limit) with a one-line ConfigError naming the layer, the
+    tensor and the element in the model's terms (``layer 1 weights W[0][3]``), its value and the
+    number the C would store. The constants are computed as :func:`float_context` computes them
+    (scaling folded into layer 1, the reference logit row subtracted, x32 for the tanh table, one
+    bias row per applied vector), so a network that passes generates exactly as before; the
+    firmware command runs it right after loading the model, before any code is generated."""
+    cont, app = split_inputs(model)
+    legs = [f["index"] for f in input_features(model) if f["src"] == "applied"]
+    n = len(model.layers)
+    for k, (W, b, act) in enumerate(folded_layers(model), start=1):
+        scale = (2 ** TANH_STEP_LOG2 // (2 if act == "logsig" else 1)
+                 if tanh == "table" and act in ("tanh", "logsig") else 1)
+        L = model.layers[k - 1]
+        how = (["the input scaling folded in"] if k == 1 else []) + \
+              (["minus the reference logit's row"] if k == n and act == "linear" else []) + \
+              ([f"x{scale} for the tanh table"] if scale != 1 else [])
+        cols = cont if k == 1 else list(range(W.shape[1]))
+        tables = [("weights", W[:, cols] * scale, lambda i, j: (f"W[{i}][{cols[j]}]", L.W[i, cols[j]]), how),
+                  ("bias", b * scale, lambda i: (f"b[{i}]", L.b[i]), how)]
+        if k == 1 and app:
+            tables.append(("bias", applied_bias(b, W[:, app], feat.SWITCH_TABLE[:, legs]) * scale,
+                           lambda v, i: (f"b[{i}] with vector {v} ({CLASSES[v]}) applied", L.b[i]),
+                           how[:1] + ["the switch states' weights added"] + how[1:]))
+        for kind, C, name, notes in tables:
+            bad = np.argwhere(~float32_fits(C))
+            if not len(bad):
+                continue
+            index = tuple(int(i) for i in bad[0])
+            elem, given = name(*index)
+            c = float(C[index])
+            stored = "" if c == float(given) else f" ({c:.6g} in the float C: {', '.join(notes)})"
+            raise ConfigError(f"{where}: layer {k} {kind} {elem} = {float(given):.6g}{stored} is not representable "
+                              f"as float32 (the float C's type, |x| <= {FLOAT32_LIMIT:.2g})")
+
+
 def float_context(model: ANNModel, prefix: str, tanh: str = "table") -> dict:
     if tanh not in ("table", "libm"):
         raise ValueError("tanh must be 'table' or 'libm'")
+    check_float32(model, tanh)
     ctx = _common(model, prefix, "float32")
     # the measured inputs are the caller's, in order and of even count: layer 1 reads in[] in place
     ctx["inputs_in_place"] = (ctx["n_x_pad"] == ctx["n_x"] and

@@ -80,6 +80,34 @@ def resolve_outputs(outputs) -> tuple:
     return ("logits",) + tuple(o for o in outputs if o != "logits")
 
 
+def _tensor_text(name: str, index: tuple) -> str:
+    """A graph initializer's element in the user's terms: "layer 2 weights W2[3][5]", "the input
+    scaling's gain x_gain[0]" (mapminmax's, from the model's x_min, x_max, y_min, y_max)."""
+    at = "".join(f"[{i}]" for i in index)
+    if name in ("x_gain", "x_offset"):
+        return f"the input scaling's {name[2:]} {name}{at}"
+    return f"layer {name[1:]} {'weights' if name[0] == 'W' else 'bias'} {name}{at}"
+
+
+def _tensor(a, name: str, np_t) -> np.ndarray:
+    """``a`` as an array of the graph's type; a one-line ConfigError naming the element (and its
+    value) that is not finite, or that the type cannot hold (float32: |x| > 3.4e38 would become
+    inf; smaller numbers round, as float32 does)."""
+    a = np.asarray(a, float)
+    with np.errstate(over="ignore", invalid="ignore"):
+        t = np.ascontiguousarray(a.astype(np_t))
+    bad = ~np.isfinite(t)
+    if bad.any():
+        index = tuple(int(i) for i in np.argwhere(bad)[0])
+        v = float(a[index])
+        what = f"{_tensor_text(name, index)} = {v:.6g}"
+        if not np.isfinite(v):
+            raise ConfigError(f"{what} is not a finite number: the model cannot be exported")
+        raise ConfigError(f"--dtype {np_t.name}: {what} is beyond {np_t.name}'s range "
+                          f"(|x| <= {float(np.finfo(np_t).max):.2g}): export with --dtype float64")
+    return t
+
+
 def build(model: ANNModel, *, dtype: str = "float32", outputs=DEFAULT_OUTPUTS, model_sha256: str = ""):
     """The onnx.ModelProto of ``model`` (checked with onnx.checker, full check)."""
     onnx = require_onnx()
@@ -89,7 +117,7 @@ def build(model: ANNModel, *, dtype: str = "float32", outputs=DEFAULT_OUTPUTS, m
     outputs = resolve_outputs(outputs)
     np_t = np.dtype(dtype)
     elem = TensorProto.FLOAT if dtype == "float32" else TensorProto.DOUBLE
-    const = lambda a, name: numpy_helper.from_array(np.ascontiguousarray(np.asarray(a, float).astype(np_t)), name)  # noqa: E731
+    const = lambda a, name: numpy_helper.from_array(_tensor(a, name, np_t), name)  # noqa: E731
     gain, offset = minmax_gain_offset(model.x_min, model.x_max, model.y_min, model.y_max)
     inits = [const(gain, "x_gain"), const(offset, "x_offset")]
     nodes = [helper.make_node("Mul", ["x", "x_gain"], ["x_mul"], name="scale_mul"),

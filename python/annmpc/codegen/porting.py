@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .qformat import c_float, c_int
+from .qformat import c_float, c_int, float32_fits
 from .render import environment, firmware_dir, render
 
 PORTING_HEADERS = ("annmpc_cycles.h",)
@@ -57,6 +57,14 @@ def golden_context(entry: dict, g) -> dict:
          "in_type": entry["input_type"], "fixed": fixed, "field": entry["debug"]["field"],
          "length": g.debug_length, "mode": g.mode, "steps": g.steps, "ties": g.ties_left_out,
          "segments": g.segments, "title": entry.get("title", entry["name"])}
+    if not fixed and g.mode != "hash":
+        for what, values in (("golden " + entry["debug"]["field"], g.debug), ("golden tolerance", g.bound)):
+            v = np.asarray(values, dtype=float)
+            if v.size and not float32_fits(v).all():
+                first = float(v.flat[np.argmin(float32_fits(v).ravel())])
+                why = ": the network's weights are too large for float32" if entry["kind"] == "ann" else ""
+                raise ValueError(f"{entry['name']}: its {what} reach {first:.6g}, beyond float32's range (the float "
+                                 f"C would overflow to inf){why}")
     c["inputs"] = [_lit_row(row, fixed) for row in g.inputs]
     c["decisions"] = [str(int(u)) + "u" for u in g.decisions]
     if g.mode == "full":

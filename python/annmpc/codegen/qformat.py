@@ -70,10 +70,19 @@ def c_int(v: int, bits: int = 32) -> str:
     return f"{v}L" if abs(v) > 32767 else f"{v}"
 
 
+FLOAT32_LIMIT = 3.4028234e38    # the largest |x| c_float writes (float32's max is 3.40282347e38)
+
+
+def float32_fits(x) -> np.ndarray:
+    """Elementwise: ``x`` is a number :func:`c_float` writes (finite, |x| <= FLOAT32_LIMIT)."""
+    x = np.asarray(x, dtype=float)
+    return np.isfinite(x) & (np.abs(x) <= FLOAT32_LIMIT)
+
+
 def c_float(x: float) -> str:
     """A float literal that round-trips float32 exactly."""
-    if not (math.isfinite(x) and abs(x) <= 3.4028234e38):
-        raise ValueError(f"constant {x!r} is not representable as float32")
+    if not (math.isfinite(x) and abs(x) <= FLOAT32_LIMIT):
+        raise ValueError(f"constant {float(x):.6g} is not representable as float32")
     s = str(np.float32(x))            # shortest decimal that round-trips float32
     if "e" not in s and "." not in s:
         s += ".0"

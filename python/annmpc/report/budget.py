@@ -47,11 +47,16 @@ CALIBRATION_NOT_COVERED = {
 
 # ---------------------------------------------------------------- cost model
 def target_path(name: str = DEFAULT_TARGET) -> Path:
+    """``--target``: a path to a .toml cost model, or the name of a shipped one (f28335)."""
     p = Path(name)
     if p.suffix == ".toml":
         return p
     from ..codegen.render import template_dir
-    return template_dir() / "targets" / f"{name}.toml"
+    shipped = template_dir() / "targets"
+    if p.suffix or len(p.parts) > 1 or p.exists() or not (shipped / f"{name}.toml").is_file():
+        names = ", ".join(sorted(q.stem for q in shipped.glob("*.toml")))
+        raise ConfigError(f"--target {name}: a cost model is a .toml file or the name of a shipped one ({names})")
+    return shipped / f"{name}.toml"
 
 
 def load_target(name: str = DEFAULT_TARGET) -> dict:

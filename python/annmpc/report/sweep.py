@@ -13,6 +13,65 @@ from typing import Callable, Iterable
 
 from ..errors import ConfigError
 
+NO_DASK = "--dask-scheduler needs dask.distributed: pip install 'annmpc[dask]'"
+SCHEDULER_TIMEOUT_S = 5.0        # check_scheduler's wait for the scheduler's answer
+
+
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    return text[:200] + " ..." if len(text) > 200 else text
+
+
+async def _identity(address: str, timeout: float) -> dict:
+    """The answer of the Dask server at ``address`` to "identity" (its type, its workers)."""
+    from distributed.comm import connect
+    from distributed.core import send_recv
+    from distributed.security import Security
+    comm = await connect(address, timeout=timeout, **Security().get_connection_args("client"))
+    try:
+        return await send_recv(comm, op="identity")
+    finally:
+        comm.abort()
+
+
+def check_scheduler(address: str, timeout: float | None = None) -> None:
+    """Check, before any work, that a Dask scheduler answers at ``address``: connect and ask it
+    who it is, waiting ``timeout`` seconds (default :data:`SCHEDULER_TIMEOUT_S`) at most.
+    A one-line ConfigError otherwise (no dask.distributed, a malformed address, nobody answering,
+    a server that is not a scheduler), so that a run does not train and build for minutes and
+    then fail at the scheduler."""
+    import asyncio
+    import importlib.util
+    if importlib.util.find_spec("distributed") is None:
+        raise ConfigError(NO_DASK)
+    from distributed.comm import registry
+    from distributed.comm.addressing import parse_address, parse_host_port
+    timeout = SCHEDULER_TIMEOUT_S if timeout is None else float(timeout)
+    where = f"--dask-scheduler {address}"
+    schemes = sorted(registry.backends)
+    try:
+        scheme, loc = parse_address(address)
+        if scheme in ("tcp", "tls", "ws", "wss"):
+            parse_host_port(loc)                    # host:port, the port a number
+    except (ValueError, TypeError):
+        scheme = None
+    if scheme not in schemes:
+        raise ConfigError(f"{where}: not a Dask address (scheme://host:port, the scheme one of "
+                          f"{', '.join(schemes)}; e.g. tcp://host:8786)")
+    try:
+        reply = asyncio.run(asyncio.wait_for(_identity(address, timeout), timeout + 1.0))
+    except (OSError, asyncio.TimeoutError) as e:   # refused, no route, unknown host, no answer in time
+        why = "" if isinstance(e, TimeoutError) or "timed out" in str(e).lower() else f"; {_one_line(e)}"
+        raise ConfigError(f"{where}: no Dask scheduler answered within {timeout:g} s (is it running, and is "
+                          f"the address right?{why})") from None
+    except Exception as e:                          # something answered, but not as Dask does
+        raise ConfigError(f"{where}: something answered, but not as a Dask scheduler does ({type(e).__name__}): "
+                          "is it a Dask scheduler's address?") from None
+    kind = reply.get("type") if isinstance(reply, dict) else None
+    if not (isinstance(kind, str) and "Scheduler" in kind):
+        raise ConfigError(f"{where} answers as a Dask {kind or 'server'}, not a scheduler (the scheduler's "
+                          "address is tcp://host:8786 by default)")
+
 
 def _bar(total: int, enabled: bool, desc: str):
     if not enabled:
@@ -57,7 +116,7 @@ def _run_dask(fn, items, address: str, bar) -> list:
     try:
         from distributed import Client, as_completed
     except ImportError:
-        raise ConfigError("--dask-scheduler needs dask.distributed: pip install 'annmpc[dask]'") from None
+        raise ConfigError(NO_DASK) from None
     try:
         client = Client(address, timeout="20s")
     except OSError as e:

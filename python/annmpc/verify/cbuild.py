@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import ConfigError
-from ..fileio import MANIFEST_SCHEMA, prune_build_dirs, touch
+from ..fileio import MANIFEST_SCHEMA, prune_build_dirs, regenerate_hint, touch
 
 DEFAULT_CFLAGS = ("-std=c99", "-O2")
 _LOADED: dict = {}
@@ -45,15 +45,16 @@ def read_manifest(directory) -> dict:
     try:
         m = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise ConfigError(f"no manifest.json in {d} (run `make firmware` first)") from None
+        raise ConfigError(f"no manifest.json in {d} (run {regenerate_hint(d)} first)") from None
     except json.JSONDecodeError as e:
-        raise ConfigError(f"{path} is not valid JSON: {e.msg}") from None
+        raise ConfigError(f"{path} is not valid JSON (line {e.lineno}, column {e.colno}: {e.msg}): "
+                          f"regenerate with {regenerate_hint(d)}") from None
     if m.get("schema") != MANIFEST_SCHEMA:
         raise ConfigError(f"{path}: unknown manifest schema {m.get('schema')!r}")
     for name, digest in m.get("files", {}).items():
         f = d / name
         if not f.is_file() or hashlib.sha256(f.read_bytes()).hexdigest() != digest:
-            raise ConfigError(f"{f} is missing or does not match manifest.json (regenerate with `make firmware`)")
+            raise ConfigError(f"{f} is missing or does not match manifest.json (regenerate with {regenerate_hint(d)})")
     return m
 
 

@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..errors import ConfigError
+from ..physics.params import RANGES as PARAM_RANGES
 from ..physics.params import SystemParams
 
 SQ3 = math.sqrt(3.0)
@@ -77,9 +78,10 @@ class Realism:
     model_C: float | None = None        # ... and this C [F]
 
     def __post_init__(self) -> None:
-        for name, v, hi in (("--model-L", self.model_L, 1.0), ("--model-C", self.model_C, 0.1)):
-            if v is not None and not (math.isfinite(v) and 0 < v <= hi):
-                raise ConfigError(f"{name} must be in (0, {hi:g}], got {v!r}")
+        for name, v, field in (("--model-L", self.model_L, "L"), ("--model-C", self.model_C, "C")):
+            lo, hi, _open, unit = PARAM_RANGES[field]          # the plant's own L and C ranges
+            if v is not None and not (math.isfinite(v) and lo <= v <= hi):
+                raise ConfigError(f"{name} must be in [{lo:g}, {hi:g}] {unit} (the plant's range), got {v:g}")
         if self.adc_bits is None and (self.adc_v_fs is not None or self.adc_i_fs is not None):
             raise ConfigError("ADC full-scale options need --adc-bits")
         if self.adc_bits is not None:

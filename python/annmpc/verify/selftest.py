@@ -28,6 +28,7 @@ from pathlib import Path
 
 from ..codegen.porting import CYCLE_UNITS, RESULT_FIELDS
 from ..errors import ConfigError
+from ..fileio import regenerate_hint
 from .cbuild import read_manifest
 from .toolchain import ARM_FLAGS, MeasureError, arm_objects, host_cc, run_tool, scratch_dir
 
@@ -45,7 +46,7 @@ def kit(directory) -> tuple:
     d = Path(directory)
     m = read_manifest(d)
     if "porting_kit" not in m:
-        raise ConfigError(f"{d} has no self-test (generated without the porting kit): run `make firmware`")
+        raise ConfigError(f"{d} has no self-test (generated without the porting kit): run {regenerate_hint(d)}")
     return m, d
 
 
