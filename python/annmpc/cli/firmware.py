@@ -116,10 +116,12 @@ def cmd_firmware(a) -> int:
     print(f"  plant: Ts = {params.Ts * 1e6:g} us, L = {params.L * 1e3:g} mH, C = {params.C * 1e6:g} uF, "
           f"Vdc = {params.Vdc:g} V; model {mpath} ({model.shape_text}, {model.profile} profile"
           + (f", test accuracy {test_acc:.4f} against its expert" if test_acc is not None else "") + ")")
+    wn = max(len(c["name"]) for c in manifest["controllers"])
+    wt = max(len(c["title"]) for c in manifest["controllers"])      # the columns fit the longest title
     for c in manifest["controllers"]:
         ops = c["ops"]
         main = ", ".join(f"{k} {v}" for k, v in sorted(ops.items(), key=lambda kv: -kv[1])[:4])
-        print(f"  {c['name']:<16} {c['title']:<44} {main}")
+        print(f"  {c['name']:<{wn}}  {c['title']:<{wt}}  {main}")
     st = manifest["porting_kit"]["selftest"]["controllers"]
     ties = sum(g["ties_left_out"] for g in st.values())
     print(f"  porting kit: annmpc_selftest.c with {sum(g['steps'] for g in st.values())} golden steps "

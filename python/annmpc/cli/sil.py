@@ -149,13 +149,10 @@ def cmd_sil(a) -> int:
     if any(fw.entry(n)["kind"] == "ann" for n in names):
         _ = fw.model                            # fail now, not after the MPC runs, if it is missing
     sil.check_run(fw, cases, names, realism, t_end=a.t_end, thd_windows=a.thd_windows)   # every error first
-    if a.delay is None and delay:
-        print("sil: --delay on: the network was trained for a DSP that applies each decision one period "
-              "late (--no-delay to refuse)", file=sys.stderr)
     total = sil.total_steps(fw, cases, names, t_end=a.t_end, apply=a.apply, thd_windows=a.thd_windows,
                             realism=realism)
     link = None
-    if a.pil:
+    if a.pil:                                   # the link opens (or fails in one line) before any note
         from ..verify.pil import PILBackend, PILLink
         link = PILLink.open(a.pil, fw.manifest, baud=a.baud, timeout=a.pil_timeout)
         backend = PILBackend(link, fw)
@@ -164,6 +161,9 @@ def cmd_sil(a) -> int:
         backend = M4Backend()
     else:
         backend = None
+    if a.delay is None and delay:
+        print("sil: --delay on: the network was trained for a DSP that applies each decision one period "
+              "late (--no-delay to refuse)", file=sys.stderr)
     bar, cb = _progress(total, a.no_progress)
     try:
         report = sil.run_sil(fw, cases, names, t_end=a.t_end, apply=a.apply, realism=realism,
