@@ -265,3 +265,24 @@ def test_a_corrupt_manifest_says_where_and_how_to_regenerate(tmp_path):
         p = run_cli(*cmd, check=False)
         _one_line_error(p, f"{tmp_path / 'manifest.json'} is not valid JSON (line 1, column",
                         f"regenerate with `annmpc firmware --out {tmp_path}` (with the options")
+
+
+@pytest.mark.parametrize("args", [("reproduce", "--out=", "--cases", "S1"), ("firmware", "--cache", ""),
+                                  ("budget", "--out=")])
+def test_an_empty_path_is_refused_not_read_as_the_current_folder(tmp_path, args):
+    code = f"import sys; from annmpc.cli import main; sys.exit(main({list(args)!r}))"
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=60)
+    _one_line_error(p, "an empty value")
+    assert not list(tmp_path.iterdir())                     # nothing written where it ran
+
+
+def test_budget_default_target_works_beside_a_folder_of_its_name(tmp_path):
+    from annmpc.report.budget import load_target, target_path
+    (tmp_path / "f28335").mkdir()                          # e.g. a CCS project named after the board
+    import os
+    here = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        assert target_path("f28335").name == "f28335.toml" and load_target()["target"]["clock_hz"] == 150e6
+    finally:
+        os.chdir(here)

@@ -144,7 +144,7 @@ def test_reproduce_finds_an_unreachable_scheduler_before_training(tmp_path):
     cache, out = tmp_path / "cache", tmp_path / "out"
     p = run_cli("reproduce", "--cases", "S1", "--dask-scheduler", "tcp://127.0.0.1:1", "--cache", cache,
                 "--out", out, check=False, timeout=60)
-    _one_line_error(p, "--dask-scheduler tcp://127.0.0.1:1: no Dask scheduler answered within 5 s")
+    _one_line_error(p, "--dask-scheduler tcp://127.0.0.1:1: nothing listens there (connection refused)")
     assert not cache.exists() and not out.exists()          # no dataset, no model, no C
 
 
@@ -159,7 +159,7 @@ def test_sweep_finds_an_unreachable_scheduler_before_running(tmp_path):
 
 
 @pytest.mark.parametrize("address,needle", [
-    ("tcp://127.0.0.1:1", "no Dask scheduler answered within 0.3 s"),
+    ("tcp://127.0.0.1:1", r"nothing listens there \(connection refused\)"),
     ("tcp://127.0.0.1:port", "not a Dask address"),
     ("tcp://127.0.0.1", "not a Dask address"),
     ("foo://127.0.0.1:1", "not a Dask address"),
@@ -175,11 +175,32 @@ def test_check_scheduler_errors(address, needle):
 def test_check_scheduler_accepts_a_scheduler_and_refuses_a_worker():
     distributed = pytest.importorskip("distributed", reason="dask.distributed not installed")
     from annmpc.report.sweep import check_scheduler
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cl:
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None,
+                                  protocol="tcp://") as cl:
+        assert cl.scheduler_address.startswith("tcp://")
         check_scheduler(cl.scheduler_address, timeout=5)
         worker = next(iter(cl.workers.values())).address
         with pytest.raises(ConfigError, match="answers as a Dask Worker, not a scheduler"):
             check_scheduler(worker, timeout=5)
+
+
+def test_check_scheduler_keeps_its_timeout_when_the_name_lookup_hangs(monkeypatch):
+    """A host name whose lookup hangs (a slow DNS server) costs the stated timeout, not the lookup's."""
+    pytest.importorskip("distributed", reason="dask.distributed not installed")
+    import socket
+    import time
+    from annmpc.report.sweep import check_scheduler
+    real = socket.getaddrinfo
+
+    def slow(host, *args, **kw):
+        if host == "slowdns.invalid":
+            time.sleep(8)
+        return real(host, *args, **kw)
+    monkeypatch.setattr(socket, "getaddrinfo", slow)
+    t0 = time.perf_counter()
+    with pytest.raises(ConfigError, match="no Dask scheduler answered within 0.5 s"):
+        check_scheduler("tcp://slowdns.invalid:8786", timeout=0.5)
+    assert time.perf_counter() - t0 < 3.0
 
 
 def test_without_dask_the_scheduler_option_says_what_to_install(tmp_path):
@@ -191,3 +212,22 @@ def test_without_dask_the_scheduler_option_says_what_to_install(tmp_path):
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     _one_line_error(p, "--dask-scheduler needs dask.distributed: pip install 'annmpc[dask]'")
     assert not cache.exists() and not out.exists()
+
+
+def test_onnx_float32_says_when_the_sums_overflow(tmp_path, onnx):
+    """Every weight fits float32, the logits do not: the reason and the remedy, not 'a bug'."""
+    mpath = tmp_path / "sums.json"
+    model = random_model(3)
+    model.layers[-1].W[2, :] = 3e38
+    model.save(mpath)
+    out = tmp_path / "s.onnx"
+    p = run_cli("export", "--onnx", out, "--model", mpath, check=False)
+    line = _one_line_error(p, "the graph's sums overflow it", "--dtype float64")
+    assert "RuntimeWarning" not in p.stderr and "a bug" not in line and not out.exists()
+
+
+def test_firmware_float32_refusal_prints_no_numpy_warning(tmp_path):
+    mpath = _model_file(tmp_path / "b.json", b=(1, 1.5e308))
+    p = run_cli("firmware", "--model", mpath, "--out", tmp_path / "fw", "--cache", tmp_path / "cache", check=False)
+    _one_line_error(p, "not representable as float32")
+    assert "RuntimeWarning" not in p.stderr

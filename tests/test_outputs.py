@@ -219,6 +219,7 @@ def unwritable(tmp_path):
     if os.geteuid() != 0:
         d = tmp_path / "ro"
         d.mkdir()
+        (d / "self").mkdir()                    # an existing (empty) folder in it, like /proc/self
         d.chmod(0o500)
         yield d
         d.chmod(0o700)
@@ -241,6 +242,7 @@ def unwritable(tmp_path):
     ("dataset", "--conditions", "{conds}", "--workers", "1", "--out", "{ro}/d.npz"),
     ("train", "--dataset", "{nowhere}", "--out", "{tmp}/m.json", "--plot", "{ro}/c.png"),
     ("firmware", "--model", "{model}", "--out", "{ro}/fw"),
+    ("firmware", "--model", "{model}", "--out", "{ro}/self"),      # exists: its new copy is built beside it
     ("budget", "--firmware", "{nowhere}", "--out", "{ro}/b"),
 ])
 def test_an_output_folder_that_cannot_be_written_is_refused_before_the_work(tmp_path, capsys, model_file,

@@ -27,12 +27,14 @@ PLOT_FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", 
 
 # ---------------------------------------------------------------- output paths, checked before the work
 def regenerate_hint(folder) -> str:
-    """How to (re)generate the firmware folder ``folder``: `make firmware` for the default one,
-    else the annmpc command that writes that folder."""
-    if Path(os.path.abspath(folder)) == Path(os.path.abspath(DEFAULT_FIRMWARE)):
-        return "`make firmware`"
+    """How to (re)generate the firmware folder ``folder``: `make firmware` for the default one in
+    annmpc's own tree (a Makefile here), else the annmpc command that writes that folder (the path
+    quoted for a shell); "with the options it was generated with" when it exists already."""
+    import shlex
     again = " (with the options it was generated with)" if (Path(folder) / "manifest.json").exists() else ""
-    return f"`annmpc firmware --out {folder}`{again}"
+    if Path(os.path.abspath(folder)) == Path(os.path.abspath(DEFAULT_FIRMWARE)) and Path("Makefile").is_file():
+        return f"`make firmware`{' (with the PROFILE= / HORIZON= it was made with)' if again else ''}"
+    return f"`annmpc firmware --out {shlex.quote(str(folder))}`{again}"
 
 
 def _name(path, flag: str) -> str:
@@ -97,9 +99,9 @@ def check_out_file(path, flag: str = "", *, suffix: str | None = None) -> Path:
         raise ConfigError(f"{name} is a directory")
     if suffix is not None and p.suffix.lower() != suffix:
         raise ConfigError(f"{name}: the file name must end in {suffix}")
-    _creatable(p.parent, name)
     if flag:                                    # a user's option (annmpc's own writers know where they write)
-        _inside_generated(p, name, include_self=False)
+        _inside_generated(p, name, include_self=False)   # before the write probe, which would sit inside it
+    _creatable(p.parent, name)
     return p
 
 
@@ -109,9 +111,9 @@ def check_out_dir(path, flag: str = "") -> Path:
     name = _name(path, flag)
     if os.path.lexists(p) and not p.is_dir():
         raise ConfigError(f"{name} is a file, not a folder")
-    _creatable(p, name)
     if flag:
         _inside_generated(p, name, include_self=True)
+    _creatable(p, name)
     return p
 
 
@@ -142,6 +144,7 @@ def check_generated_dir(path, flag: str = "") -> Path:
         return p
     if not p.is_dir():
         raise ConfigError(f"{name} is a file, not a folder: annmpc writes a whole folder there")
+    _probe_write(Path(os.path.realpath(p)).parent, name)     # atomic_dir builds the new folder beside it
     entries = sorted(e.name for e in p.iterdir())
     if not entries:
         return p

@@ -43,7 +43,7 @@ def cmd_budget(a) -> int:
         check_out_file(out / name)
     budget.load_target(a.target)                 # a bad cost model fails before the work, naming the field
     if not (Path(a.firmware) / "manifest.json").is_file():
-        raise UsageError(f"no manifest.json in {a.firmware} (run {regenerate_hint(a.firmware)} first, or pass --firmware DIR)")
+        raise UsageError(f"no manifest.json in {a.firmware}: run {regenerate_hint(a.firmware)} first, or pass --firmware DIR")
     measured = meas.load_measured(a.measured) if a.measured else None        # a bad file fails before the work
     data = jsonable(budget.collect(a.firmware, target=a.target, measure=a.measure, m4=a.m4))
     if measured is not None:

@@ -51,13 +51,27 @@ class CommandParser(Parser):
         unknown = self._unknown_options(args)   # before argparse's "required" check, which hides them
         if unknown:
             self.error(f"unrecognized arguments: {' '.join(unknown)}")
+        empty = self._empty_value(args)        # '--save ""' would read as "not given", '--out ""' as '.'
+        if empty:
+            self.error(f"argument {empty}: an empty value")
         ns, extras = super().parse_known_args(args, namespace)
         if extras:
             self.error(f"unrecognized arguments: {' '.join(extras)}")
-        for act in self._actions:               # '--save ""' would otherwise read as "not given"
-            if act.option_strings and getattr(ns, act.dest, None) == "" and act.default != "":
-                self.error(f"argument {act.option_strings[-1]}: an empty value")
         return ns, extras
+
+    def _empty_value(self, args) -> str | None:
+        """The first option given an empty value ('--out ""' or '--out='), as typed, or None."""
+        known = self._option_string_actions
+        for i, tok in enumerate(args):
+            if tok == "--":
+                break
+            name, eq, value = tok.partition("=")
+            act = known.get(name) if tok.startswith("-") else None
+            if act is None or act.nargs == 0:
+                continue
+            if (eq and value == "") or (not eq and i + 1 < len(args) and args[i + 1] == ""):
+                return name
+        return None
 
     def _unknown_options(self, args) -> list:
         """The option-like tokens no option of this parser takes (argparse's rules: an exact name,

@@ -21,6 +21,10 @@ def cmd_export(a) -> int:
     proto = ox.build(model, dtype=a.dtype, outputs=outputs, model_sha256=sha)
     check = ox.reference_check(proto, model)
     tol = 1e-4 if a.dtype == "float32" else 1e-10
+    if not check["logits_finite"]:
+        raise UsageError(f"model {mpath}: every weight fits {a.dtype}, but the graph's sums overflow it on inputs "
+                         f"in the training range (logits reach inf): not written"
+                         + ("; export with --dtype float64" if a.dtype == "float32" else ""))
     if check["max_rel_logit_diff"] > tol:
         raise UsageError(f"the ONNX graph's logits differ from the model's by {check['max_rel_logit_diff']:.1e} "
                          f"relative (> {tol:g}): not written (a bug: please report)")

@@ -273,7 +273,13 @@ def check_float32(model: ANNModel, tanh: str = "table", where: str = "model") ->
     number the C would store. The constants are computed as :func:`float_context` computes them
     (scaling folded into layer 1, the reference logit row subtracted, x32 for the tanh table, one
     bias row per applied vector), so a network that passes generates exactly as before; the
-    firmware command runs it right after loading the model, before any code is generated."""
+    firmware command runs it right after loading the model, before any code is generated. (Huge
+    values overflow float64 on the way to inf, which is the refusal: numpy's warnings stay quiet.)"""
+    with np.errstate(over="ignore", invalid="ignore"):
+        _check_float32(model, tanh, where)
+
+
+def _check_float32(model: ANNModel, tanh: str, where: str) -> None:
     cont, app = split_inputs(model)
     legs = [f["index"] for f in input_features(model) if f["src"] == "applied"]
     n = len(model.layers)

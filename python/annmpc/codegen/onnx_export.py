@@ -19,6 +19,7 @@ states of logit 0..6), that rule, the scaling, the rotation, the profile and the
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 
@@ -176,7 +177,10 @@ def reference_check(proto, model: ANNModel, n: int = 1000, seed: int = 0) -> dic
     c, h = (model.x_min + model.x_max) / 2, (model.x_max - model.x_min) / 2
     X = rng.uniform(c - h, c + h, (n, model.inputs))
     dtype = np.float32 if proto.graph.input[0].type.tensor_type.elem_type == 1 else np.float64
-    z = ReferenceEvaluator(proto).run(["logits"], {"x": X.astype(dtype)})[0].astype(float)
-    ref = model.logits(X.astype(dtype).astype(float))
-    rel = np.abs(z - ref) / np.maximum(1.0, np.abs(ref).max(axis=1, keepdims=True))
-    return {"samples": n, "decisions_equal": int((z.argmax(1) == ref.argmax(1)).sum()), "max_rel_logit_diff": float(rel.max())}
+    with np.errstate(over="ignore", invalid="ignore"):    # an overflowing graph is reported, not warned
+        z = ReferenceEvaluator(proto).run(["logits"], {"x": X.astype(dtype)})[0].astype(float)
+        ref = model.logits(X.astype(dtype).astype(float))
+        rel = np.abs(z - ref) / np.maximum(1.0, np.abs(ref).max(axis=1, keepdims=True))
+    finite = bool(np.all(np.isfinite(z)))
+    return {"samples": n, "decisions_equal": int((z.argmax(1) == ref.argmax(1)).sum()),
+            "max_rel_logit_diff": float(rel.max()) if finite else math.inf, "logits_finite": finite}

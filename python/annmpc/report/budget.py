@@ -53,7 +53,7 @@ def target_path(name: str = DEFAULT_TARGET) -> Path:
         return p
     from ..codegen.render import template_dir
     shipped = template_dir() / "targets"
-    if p.suffix or len(p.parts) > 1 or p.exists() or not (shipped / f"{name}.toml").is_file():
+    if p.suffix or len(p.parts) > 1 or not (shipped / f"{name}.toml").is_file():
         names = ", ".join(sorted(q.stem for q in shipped.glob("*.toml")))
         raise ConfigError(f"--target {name}: a cost model is a .toml file or the name of a shipped one ({names})")
     return shipped / f"{name}.toml"

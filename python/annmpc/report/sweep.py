@@ -44,29 +44,56 @@ def check_scheduler(address: str, timeout: float | None = None) -> None:
     import importlib.util
     if importlib.util.find_spec("distributed") is None:
         raise ConfigError(NO_DASK)
+    import threading
+
     from distributed.comm import registry
     from distributed.comm.addressing import parse_address, parse_host_port
     timeout = SCHEDULER_TIMEOUT_S if timeout is None else float(timeout)
     where = f"--dask-scheduler {address}"
-    schemes = sorted(registry.backends)
     try:
         scheme, loc = parse_address(address)
+        registry.get_backend(scheme)                # also the transports plugins add (entry points)
         if scheme in ("tcp", "tls", "ws", "wss"):
-            parse_host_port(loc)                    # host:port, the port a number
+            host, port = parse_host_port(loc)       # host:port, the port a number
     except (ValueError, TypeError):
-        scheme = None
-    if scheme not in schemes:
         raise ConfigError(f"{where}: not a Dask address (scheme://host:port, the scheme one of "
-                          f"{', '.join(schemes)}; e.g. tcp://host:8786)")
-    try:
-        reply = asyncio.run(asyncio.wait_for(_identity(address, timeout), timeout + 1.0))
-    except (OSError, asyncio.TimeoutError) as e:   # refused, no route, unknown host, no answer in time
+                          f"{', '.join(sorted(registry.backends))}; e.g. tcp://host:8786)") from None
+    nobody = (f"{where}: no Dask scheduler answered within {timeout:g} s (is it running, and is "
+              "the address right?")
+    # The check runs in a daemon thread joined with the timeout: a host name lookup that hangs (a
+    # slow DNS server) cannot hold the command longer than stated.
+    out: dict = {}
+
+    def ask():
+        if scheme == "tcp":                         # nobody listening: say so at once (Dask retries
+            import socket                           # a refused connection until its timeout)
+            try:
+                socket.create_connection((host, port), timeout=timeout).close()
+            except ConnectionRefusedError:
+                out["refused"] = True
+                return
+            except OSError:
+                pass                                # unknown host, no route: the exchange reports it
+        try:
+            out["reply"] = asyncio.run(asyncio.wait_for(_identity(address, timeout), timeout))
+        except BaseException as e:                  # reported by the caller's thread
+            out["error"] = e
+    t = threading.Thread(target=ask, name="annmpc-check-scheduler", daemon=True)
+    t.start()
+    t.join(timeout + 1.0)
+    if t.is_alive():
+        raise ConfigError(nobody + ")")
+    if out.get("refused"):
+        raise ConfigError(f"{where}: nothing listens there (connection refused): is the scheduler running, "
+                          "and is the address right?")
+    e = out.get("error")
+    if isinstance(e, (OSError, asyncio.TimeoutError)):   # refused, no route, unknown host, no answer in time
         why = "" if isinstance(e, TimeoutError) or "timed out" in str(e).lower() else f"; {_one_line(e)}"
-        raise ConfigError(f"{where}: no Dask scheduler answered within {timeout:g} s (is it running, and is "
-                          f"the address right?{why})") from None
-    except Exception as e:                          # something answered, but not as Dask does
+        raise ConfigError(nobody + why + ")")
+    if e is not None:                               # something answered, but not as Dask does
         raise ConfigError(f"{where}: something answered, but not as a Dask scheduler does ({type(e).__name__}): "
-                          "is it a Dask scheduler's address?") from None
+                          "is it a Dask scheduler's address?")
+    reply = out["reply"]
     kind = reply.get("type") if isinstance(reply, dict) else None
     if not (isinstance(kind, str) and "Scheduler" in kind):
         raise ConfigError(f"{where} answers as a Dask {kind or 'server'}, not a scheduler (the scheduler's "

@@ -45,7 +45,7 @@ def read_manifest(directory) -> dict:
     try:
         m = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise ConfigError(f"no manifest.json in {d} (run {regenerate_hint(d)} first)") from None
+        raise ConfigError(f"no manifest.json in {d}: run {regenerate_hint(d)} first") from None
     except json.JSONDecodeError as e:
         raise ConfigError(f"{path} is not valid JSON (line {e.lineno}, column {e.colno}: {e.msg}): "
                           f"regenerate with {regenerate_hint(d)}") from None
@@ -54,7 +54,7 @@ def read_manifest(directory) -> dict:
     for name, digest in m.get("files", {}).items():
         f = d / name
         if not f.is_file() or hashlib.sha256(f.read_bytes()).hexdigest() != digest:
-            raise ConfigError(f"{f} is missing or does not match manifest.json (regenerate with {regenerate_hint(d)})")
+            raise ConfigError(f"{f} is missing or does not match manifest.json: regenerate with {regenerate_hint(d)}")
     return m
 
 
