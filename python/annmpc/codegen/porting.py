@@ -59,9 +59,10 @@ def golden_context(entry: dict, g) -> dict:
          "segments": g.segments, "title": entry.get("title", entry["name"])}
     if not fixed and g.mode != "hash":
         for what, values in (("golden " + entry["debug"]["field"], g.debug), ("golden tolerance", g.bound)):
-            v = np.asarray(values, dtype=float)
-            if v.size and not float32_fits(v).all():
-                first = float(v.flat[np.argmin(float32_fits(v).ravel())])
+            v = np.asarray(values, dtype=float).ravel()
+            bad = np.flatnonzero(~float32_fits(v))
+            if bad.size:
+                first = float(v[bad[0]])
                 why = ": the network's weights are too large for float32" if entry["kind"] == "ann" else ""
                 raise ValueError(f"{entry['name']}: its {what} reach {first:.6g}, beyond float32's range (the float "
                                  f"C would overflow to inf){why}")
