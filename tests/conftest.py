@@ -19,7 +19,7 @@ def paper_dataset():
 def run_cli(*args, check=True, timeout=600):
     """Run the installed console script as a user would."""
     exe = Path(sys.executable).with_name("annmpc")
-    cmd = [str(exe) if exe.exists() else sys.executable, *([] if exe.exists() else ["-m", "annmpc.cli"]), *map(str, args)]
+    cmd = [str(exe) if exe.exists() else sys.executable, *([] if exe.exists() else ["-m", "annmpc"]), *map(str, args)]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
     if check and p.returncode != 0:
         raise AssertionError(f"{cmd} failed ({p.returncode}):\n{p.stderr}")

@@ -286,3 +286,14 @@ def test_budget_default_target_works_beside_a_folder_of_its_name(tmp_path):
         assert target_path("f28335").name == "f28335.toml" and load_target()["target"]["clock_hz"] == 150e6
     finally:
         os.chdir(here)
+
+
+def test_python_dash_m_annmpc_is_the_console_script():
+    """`python -m annmpc` (no console script on PATH, e.g. a PYTHONPATH checkout) runs the same
+    command line: same output, same exit status, same one-line errors."""
+    script = run_cli("--version")
+    p = subprocess.run([sys.executable, "-m", "annmpc", "--version"], capture_output=True, text=True, cwd=ROOT)
+    assert (p.returncode, p.stdout) == (script.returncode, script.stdout) and script.stdout.strip()
+    bad = subprocess.run([sys.executable, "-m", "annmpc", "train", "--epochs", "0"], capture_output=True,
+                         text=True, cwd=ROOT)
+    _one_line_error(bad, "--epochs")
