@@ -89,7 +89,7 @@ static inline int32_t annmpc_dot_q16(const int16_t *w, const int16_t *x, uint16_
  * row of a layer in one routine (RPT #n-1 || QMACL; no C idiom produces QMACL, SPRU514 documents
  * DMAC only); this is the portable twin its C twins call, counted as one row of that routine
  * executes (ZAPA, bias, RPT, ADDL ACC,P, the store, the inputs' pointer again). Also the C28x
- * build with ANNMPC_C28X_NO_ASM (a __qmpy32 per term: the same result, several times slower). */
+ * build with ANNMPC_C28X_NO_ASM (an annmpc_qmpy32 per term: the same result, several times slower). */
 static inline void annmpc_row_q32(int32_t *y, const int32_t *w, const int32_t *x, int32_t bias, uint16_t n)
 {
     int32_t acc = bias;

@@ -9,8 +9,9 @@
  *   - Right shifts of signed values are arithmetic (floor), as on the C28x (ASR/SFR) and on
  *     every compiler we test (gcc, clang). annmpc_static_check_asr() documents the assumption.
  *   - Multiplies never overflow: the generator chooses every Q format from interval bounds over
- *     the declared input range, and the inputs are clamped to that range on entry. Additions
- *     still saturate, so a violated assumption degrades gracefully instead of wrapping.
+ *     the declared input range, and the inputs are clamped to that range on entry
+ *     (annmpc_clamp32). Sums, the repeated MACs' included, are plain int32 additions that the same
+ *     bounds prove in range; only a left shift the generator chooses saturates (annmpc_shift32). annmpc_add32/sub32 saturate for callers of this header.
  *   - Types: int is 16 bits on the C28x, so every product is formed in an explicitly cast
  *     32- or 64-bit type, and constants above 32767 carry an L suffix.
  */
@@ -58,13 +59,20 @@ static inline int32_t annmpc_sub32(int32_t a, int32_t b)
 }
 
 /*
- * (a * b) >> q with a 64-bit intermediate product, floor rounding, result truncated to 32 bits.
- * This is exactly the C28x intrinsic __qmpy32 (IMPYL/QMPYL sequence, SPRU514 Table 7-6), which
- * is inline; the portable form would be a run-time library call on the C28x (64-bit multiply).
- * Callers guarantee that the result fits (range analysis), so the truncation never bites.
+ * (a * b) >> q with a 64-bit intermediate product, floor rounding, result truncated to 32 bits;
+ * q is always a constant (the generator's shifts, 0..62).
+ * On the C28x this is the compiler's inline IQmath intrinsic __IQxmpy(a, b, 32 - q), the one
+ * C2000Ware's IQmathLib.h builds _IQmpyIQX(A, IQA, B, IQB) on (N = GLOBAL_Q + 32 - IQA - IQB; the
+ * IQmath guide, IQNmpyIQX: "32 bits" accuracy, no rounding, ~7 cycles, its example shifts by 33):
+ * IMPYL P,XT + QMPYL ACC,XT give the 64-bit product in ACC:P, and LSL64 (q < 32) or ASR64 (q > 32)
+ * by a constant leaves bits q+31..q in ACC, which is this floor shift. __qmpy32 is not used: the
+ * reference (c28x-costs.md) has it as an MPYXU/MPYA sequence, not this exact product. The
+ * portable form would be a run-time library call on the C28x (64-bit multiply). Callers
+ * guarantee that the result fits (range analysis), so the truncation never bites. Check the
+ * listing (-k) for IMPYL/QMPYL and one LSL64/ASR64 per product.
  */
 #if defined(__TMS320C28XX__)
-#define annmpc_qmpy32(a, b, q) __qmpy32((a), (b), (q))
+#define annmpc_qmpy32(a, b, q) ((int32_t)__IQxmpy((a), (b), 32 - (q)))
 #else
 static inline int32_t annmpc_qmpy32(int32_t a, int32_t b, int q)
 {

@@ -3,8 +3,9 @@
  * and running the __TMS320C28XX__ branch of the generated C on the host (tests only; force-included
  * with -include, together with -D__TMS320C28XX__ -Wno-unknown-pragmas -fno-strict-aliasing).
  *
- *   __qmpy32(a, b, q)  (a * b) >> q with a 64-bit product, truncated to 32 bits (SPRU514, intrinsics
- *                      table: "extended precision DSP Q math", the MPYXU/MPYA/QMPYL sequence);
+ *   __IQxmpy(a, b, n)  (a * b) >> (32 - n) with the exact 64-bit product, floor, truncated to 32
+ *                      bits (IMPYL/QMPYL, then LSL64 #n or ASR64 #-n: IQmathLib.h's _IQmpyIQX,
+ *                      the IQmath guide's IQNmpyIQX; n from -30 to 32 here);
  *   __dmac(a, b, acc1, acc2, shift)
  *                      one DMAC ACC:P,loc32,*XAR7: a and b are pairs of int16 packed in a long
  *                      (SPRU514 "__dmac": res holds the sum over int arrays of length 2N, two
@@ -25,11 +26,11 @@
  * headers first. int is 32 bits, short 16, long long 64 on the hosts the tests run on (x86-64,
  * aarch64 Linux), so these are int32_t, int16_t/uint16_t and int64_t. */
 
-static inline int shim_qmpy32(int a, int b, int q)
+static inline int shim_iqxmpy(int a, int b, int n)
 {
-    return (int)(((long long)a * (long long)b) >> q);
+    return (int)(((long long)a * (long long)b) >> (32 - n));
 }
-#define __qmpy32(a, b, q) shim_qmpy32((a), (b), (q))
+#define __IQxmpy(a, b, n) shim_iqxmpy((a), (b), (n))
 
 static inline void shim_dmac(int a, int b, int *acc1, int *acc2, int shift)
 {

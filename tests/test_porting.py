@@ -226,6 +226,21 @@ def test_f28335_example_compiles_under_the_shim(kit, tmp_path):
     assert (ex / "F28335_annmpc.cmd").is_file() and "ramfuncs" in (ex / "F28335_annmpc.cmd").read_text()
 
 
+def test_f28335_linker_file_puts_the_isr_controller_and_initflash_in_ram(kit):
+    """The linker command file copies to RAM the code and const tables of the controller
+    annmpc_board.h makes the ISR's default, and C2000Ware's .TI.ramfunc functions (InitFlash must
+    not run from the flash it reconfigures; TI's sources use that section from compiler 15.9 on)."""
+    import re
+    board = (kit / "annmpc_board.h").read_text()
+    name = re.search(r"#define ANNMPC_BOARD_CONTROLLER_STEP (\w+)_step", board).group(1)
+    assert name in {e["name"] for e in read_manifest(kit)["controllers"]}
+    cmd = (ROOT / "firmware_c" / "f28335_example" / "F28335_annmpc.cmd").read_text()
+    ram = re.search(r"ramfuncs\s*:\s*\{(.*?)\}", re.sub(r"/\*.*?\*/", "", cmd, flags=re.S), re.S).group(1).split()
+    assert {"*(ramfuncs)", "*(.TI.ramfunc)", "*(annmpc_weights)"} <= set(ram), ram
+    objs = [(ram[i], ram[i + 1]) for i in range(len(ram) - 1) if ram[i].endswith("obj")]
+    assert objs == [(f"*{name}.*obj", "(.text)"), (f"*{name}.*obj", "(.econst)")], objs
+
+
 # ------------------------------------------------------------------ sanitizers
 def test_selftest_and_pil_target_under_sanitizers(kit_options, tmp_path):
     """ASan + UBSan: the self-test passes, and the PIL target's parser survives random bytes mixed

@@ -3,17 +3,29 @@
  * ABI). Add TI's DSP2833x_Headers_nonBIOS.cmd (peripheral register placement) to the project too.
  *
  * Memory map of the F28335 (SPRS439): 256K x 16 flash (sectors A..H at 0x300000), SARAM
- * M0/M1 (1K words each), L0..L7 (4K words each; L0..L3 shared with the CLA/DMA-free program space).
+ * M0/M1 (1K words each), L0..L7 (4K words each; L0..L3 are the code-security (CSM) protected
+ * blocks, L4..L7 the ones the DMA reaches). The ranges are those of TI's F28335.cmd (C2000Ware).
  *
  * ramfuncs: code that runs from zero-wait SARAM (L0..L1), loaded in flash and copied at boot by
- * MemCopy(&RamfuncsLoadStart, &RamfuncsLoadEnd, &RamfuncsRunStart) in main.c: the ISR (by
- * #pragma CODE_SECTION) and the generated controller's code and const tables (by object file
- * name below: change annmpc_ann_q16 to the controller you run), and the ANN layers' weights
- * (section annmpc_weights): in L0..L1, while the activations live on the stack in M0/M1 (a
- * hardware network's input vector in its state, ctrl.x, in .ebss: L2..L3), so the two
- * operands of every repeated MAC come from different RAM blocks. This is what the budget's "RAM"
- * column assumes; without it use the "flash" column. With EABI (--abi=eabi, compiler >= 18.x)
- * name the section .TI.ramfunc and the input sections .text:* as TI's EABI examples do.
+ * MemCopy(&RamfuncsLoadStart, &RamfuncsLoadEnd, &RamfuncsRunStart) in main.c:
+ *   - the input sections "ramfuncs" and ".TI.ramfunc": the ISR (#pragma CODE_SECTION), the q32
+ *     layers' assembly routines, and C2000Ware's InitFlash and DSP28x_usDelay, which TI's sources
+ *     put in .TI.ramfunc with compiler 15.9 or newer and in ramfuncs before (TI's F28335.cmd picks
+ *     one by __TI_COMPILER_VERSION__; this file takes both). InitFlash must run from RAM;
+ *   - the ANN layers' weights (section annmpc_weights, #pragma DATA_SECTION in the generated C);
+ *   - the code and const tables (tanh table, biases, vectors) of the controller the ISR runs, by
+ *     object file name: annmpc_ann_q32, the default of annmpc_board.h (the first fixed-point ANN
+ *     of `make firmware`). If you run another controller (ANNMPC_BOARD_CONTROLLER_*), or your
+ *     firmware's annmpc_board.h names another default, change the two lines below to its name.
+ *     The pattern "*NAME.*obj" matches NAME.obj and NAME.c.obj with any leading path; check in
+ *     the linker's .map file that the ramfuncs output section lists that object's .text and
+ *     .econst: if it does not, the controller runs from flash and the budget's "flash" column
+ *     applies, not the "RAM" one.
+ * The activations live on the stack in M0/M1 (a hardware network's input vector in its state,
+ * ctrl.x, in .ebss: L2..L3), so the two operands of every repeated MAC come from different RAM
+ * blocks. This is what the budget's "RAM" column assumes. COFF ABI, as C2000Ware's f2833x
+ * support: with EABI (--abi=eabi) the sections are .const, .bss, .sysmem and .init_array and the
+ * linker symbols lose their leading underscore (RamfuncsLoadStart ...), as in TI's EABI examples.
  */
 MEMORY
 {
@@ -48,9 +60,10 @@ SECTIONS
    .pinit     : > FLASHA,     PAGE = 0
    .text      : >> FLASHA | FLASHC | FLASHE,  PAGE = 0
    ramfuncs   : { *(ramfuncs)                 /* the ISR, annmpc_ann_q32_layers.asm */
+                  *(.TI.ramfunc)              /* InitFlash, DSP28x_usDelay (compiler >= 15.9) */
                   *(annmpc_weights)           /* every generated layer's weights (DATA_SECTION) */
-                  annmpc_ann_q16.obj (.text)
-                  annmpc_ann_q16.obj (.econst) }
+                  *annmpc_ann_q32.*obj (.text)      /* the ISR's controller (annmpc_board.h) */
+                  *annmpc_ann_q32.*obj (.econst) }
                 LOAD = FLASHD, RUN = RAML0L1,
                 LOAD_START(_RamfuncsLoadStart), LOAD_END(_RamfuncsLoadEnd),
                 RUN_START(_RamfuncsRunStart), PAGE = 0

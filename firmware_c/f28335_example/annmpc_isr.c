@@ -31,9 +31,15 @@
 #endif
 #define SQRT3_INV    0.57735027f
 
-/* ePWM1 period for Ts in TBCLK counts (TBCLK = SYSCLKOUT = 150 MHz, up-count: TBPRD + 1 counts). */
+/* ePWM period for Ts in TBCLK counts (TBCLK = SYSCLKOUT = 150 MHz: HSPCLKDIV and CLKDIV are set
+ * to /1 below; up-count: TBPRD + 1 counts). */
 #define SYSCLK_HZ    150.0e6f
 #define PWM_PERIOD   ((Uint16)(ANNMPC_BOARD_TS_S * SYSCLK_HZ + 0.5f) - 1u)
+/* Dead time of each leg's complementary pair, in TBCLK counts (example: 150 = 1 us): set it to
+ * what your gate drivers and switches need. */
+#ifndef DEAD_BAND_COUNTS
+#define DEAD_BAND_COUNTS 150u
+#endif
 
 static ANNMPC_BOARD_CONTROLLER_STATE ctrl;     /* the controller's memory: one instance */
 static float vref_phase;                       /* reference angle, advanced by 2 pi f Ts per period */
@@ -59,14 +65,17 @@ static int32_t quantise(float x)
 }
 #endif
 
-/* Force each leg high (Sx = 1) or low with the action-qualifier continuous software force. */
+/* Force each leg high (Sx = 1) or low with the action-qualifier continuous software force. The
+ * force register is shadowed (AQSFRC.RLDCSF = 0, load at TBCTR = 0) and the three time bases are
+ * synchronised, so the three legs switch together at the start of the next period: the one-period
+ * delay the delay-compensated controllers (sil --delay) are built for. */
 static void apply_vector(uint16_t index)
 {
     static const uint16_t states[ANNMPC_N_VECTORS] = ANNMPC_SWITCH_STATES;
     uint16_t s = states[index];
     EPwm1Regs.AQCSFRC.bit.CSFA = (s & 4u) ? 2u : 1u;   /* 2: force high, 1: force low */
     EPwm2Regs.AQCSFRC.bit.CSFA = (s & 2u) ? 2u : 1u;
-    EPwm3Regs.AQCSFRC.bit.CSFA = (s & 1u) ? 2u : 1u;   /* complementary B outputs via dead-band */
+    EPwm3Regs.AQCSFRC.bit.CSFA = (s & 1u) ? 2u : 1u;   /* B outputs: complementary, from the dead band */
 }
 
 #if defined(__TMS320C28XX__)
@@ -126,6 +135,27 @@ void annmpc_controller_setup(void)
     vref_phase = 0.0f;
 }
 
+/* One leg: up-count over one sampling period at TBCLK = SYSCLKOUT, outputs forced low until the
+ * first decision, shadowed continuous force (loaded at TBCTR = 0), active-high complementary
+ * dead band on A (both edges delayed DEAD_BAND_COUNTS). */
+static void setup_leg(volatile struct EPWM_REGS *pwm, Uint16 phase_load, Uint16 sync_out)
+{
+    pwm->TBPRD = PWM_PERIOD;
+    pwm->TBPHS.half.TBPHS = 0u;
+    pwm->TBCTL.bit.HSPCLKDIV = 0u;                 /* /1 (not the reset value) */
+    pwm->TBCTL.bit.CLKDIV = 0u;                    /* /1 */
+    pwm->TBCTL.bit.PHSEN = phase_load;
+    pwm->TBCTL.bit.SYNCOSEL = sync_out ? 1u : 0u;  /* 1: TBCTR = 0, 0: pass SYNCI through */
+    pwm->AQSFRC.bit.RLDCSF = 0u;                   /* force loaded from its shadow at TBCTR = 0 */
+    pwm->AQCSFRC.bit.CSFA = 1u;                    /* A low, B high (vector 000) until the first decision */
+    pwm->DBCTL.bit.IN_MODE = 0u;                   /* A feeds both delays */
+    pwm->DBCTL.bit.POLSEL = 2u;                    /* active high complementary: B = not A */
+    pwm->DBCTL.bit.OUT_MODE = 3u;                  /* both edges delayed */
+    pwm->DBRED = DEAD_BAND_COUNTS;
+    pwm->DBFED = DEAD_BAND_COUNTS;
+    pwm->TBCTL.bit.CTRMODE = 0u;                   /* up-count */
+}
+
 void annmpc_adc_pwm_setup(void)
 {
     EALLOW;
@@ -133,17 +163,31 @@ void annmpc_adc_pwm_setup(void)
     GpioCtrlRegs.GPADIR.bit.GPIO31 = 1;            /* the timing pin */
     EDIS;
     InitAdc();
-    AdcRegs.ADCMAXCONV.all = 0x0008;               /* 9 conversions on SEQ1 (ADCRESULT0..8) */
-    AdcRegs.ADCCHSELSEQ1.all = 0x3210;             /* example channel map: ADCINA0..A8 */
+    AdcRegs.ADCTRL1.bit.SEQ_CASC = 1;              /* cascaded: one 16-state sequencer (SEQ1 alone has 8) */
+    AdcRegs.ADCMAXCONV.all = 0x0008;               /* 9 conversions (ADCRESULT0..8) */
+    AdcRegs.ADCCHSELSEQ1.all = 0x3210;             /* example channel map: ADCINA0..A7, then B0 */
     AdcRegs.ADCCHSELSEQ2.all = 0x7654;
-    AdcRegs.ADCCHSELSEQ3.all = 0x0008;
-    AdcRegs.ADCTRL2.bit.EPWM_SOCA_SEQ1 = 1;        /* ePWM1 SOCA starts SEQ1 */
+    AdcRegs.ADCCHSELSEQ3.all = 0x0008;             /* CONV08 = 8: ADCINB0 */
+    AdcRegs.ADCTRL2.bit.EPWM_SOCA_SEQ1 = 1;        /* ePWM1 SOCA starts the sequence */
     AdcRegs.ADCTRL2.bit.INT_ENA_SEQ1 = 1;          /* interrupt at the end of the sequence */
-    EPwm1Regs.TBPRD = PWM_PERIOD;                  /* one sampling period */
-    EPwm1Regs.ETSEL.bit.SOCAEN = 1;
-    EPwm1Regs.ETSEL.bit.SOCASEL = 1;               /* SOCA when TBCTR = 0 */
+
+    /* ePWM1..3, one per leg (gates on GPIO0..5, DSP2833x_EPwm.c): same period, up-count,
+     * TBCLK = SYSCLKOUT; ePWM1 sends a sync at TBCTR = 0 and ePWM2/3 load TBPHS = 0 from it. */
+    InitEPwm1Gpio();
+    InitEPwm2Gpio();
+    InitEPwm3Gpio();
+    EALLOW;
+    SysCtrlRegs.PCLKCR0.bit.TBCLKSYNC = 0;         /* hold the time bases while configuring */
+    EDIS;
+    setup_leg(&EPwm1Regs, 0u, 1u);                 /* master: no phase load, sync out at TBCTR = 0 */
+    setup_leg(&EPwm2Regs, 1u, 0u);                 /* phase load from the sync, passed on */
+    setup_leg(&EPwm3Regs, 1u, 0u);
+    EPwm1Regs.ETSEL.bit.SOCASEL = 1;               /* ADC SOCA when TBCTR = 0 */
     EPwm1Regs.ETPS.bit.SOCAPRD = 1;
-    EPwm1Regs.TBCTL.bit.CTRMODE = 0;               /* up-count */
+    EPwm1Regs.ETSEL.bit.SOCAEN = 1;
+    EALLOW;
+    SysCtrlRegs.PCLKCR0.bit.TBCLKSYNC = 1;         /* start the three together */
+    EDIS;
     PieCtrlRegs.PIEIER1.bit.INTx6 = 1;             /* ADCINT: PIE group 1, INT6 */
     IER |= M_INT1;
 }

@@ -69,7 +69,10 @@ struct ADCST_BITS { Uint16 INT_SEQ1:1; Uint16 INT_SEQ2:1; Uint16 SEQ1_BSY:1; Uin
                     Uint16 rsvd1:8; };
 union ADCST_REG { Uint16 all; struct ADCST_BITS bit; };
 union ADC_ALL { Uint16 all; };
-struct ADC_REGS { union ADC_ALL ADCTRL1; union ADCTRL2_REG ADCTRL2; union ADC_ALL ADCMAXCONV;
+struct ADCTRL1_BITS { Uint16 rsvd1:4; Uint16 SEQ_CASC:1; Uint16 SEQ_OVRD:1; Uint16 CONT_RUN:1; Uint16 CPS:1;
+                      Uint16 ACQ_PS:4; Uint16 SUSMOD:2; Uint16 RESET:1; Uint16 rsvd2:1; };
+union ADCTRL1_REG { Uint16 all; struct ADCTRL1_BITS bit; };
+struct ADC_REGS { union ADCTRL1_REG ADCTRL1; union ADCTRL2_REG ADCTRL2; union ADC_ALL ADCMAXCONV;
                   union ADC_ALL ADCCHSELSEQ1; union ADC_ALL ADCCHSELSEQ2; union ADC_ALL ADCCHSELSEQ3;
                   union ADC_ALL ADCCHSELSEQ4; union ADC_ALL ADCASEQSR;
                   Uint16 ADCRESULT0, ADCRESULT1, ADCRESULT2, ADCRESULT3, ADCRESULT4, ADCRESULT5, ADCRESULT6,
@@ -90,11 +93,29 @@ union ETSEL_REG { Uint16 all; struct ETSEL_BITS bit; };
 struct ETPS_BITS { Uint16 INTPRD:2; Uint16 INTCNT:2; Uint16 rsvd1:4; Uint16 SOCAPRD:2; Uint16 SOCACNT:2;
                    Uint16 SOCBPRD:2; Uint16 SOCBCNT:2; };
 union ETPS_REG { Uint16 all; struct ETPS_BITS bit; };
-struct EPWM_REGS { union TBCTL_REG TBCTL; Uint16 TBPRD; union AQCSFRC_REG AQCSFRC; union ETSEL_REG ETSEL;
-                   union ETPS_REG ETPS; };
+struct TBPHS_HRPWM_REG { Uint16 TBPHSHR; Uint16 TBPHS; };
+union TBPHS_HRPWM_GROUP { Uint32 all; struct TBPHS_HRPWM_REG half; };
+struct AQSFRC_BITS { Uint16 ACTSFA:2; Uint16 OTSFA:1; Uint16 ACTSFB:2; Uint16 OTSFB:1; Uint16 RLDCSF:2;
+                     Uint16 rsvd1:8; };
+union AQSFRC_REG { Uint16 all; struct AQSFRC_BITS bit; };
+struct DBCTL_BITS { Uint16 OUT_MODE:2; Uint16 POLSEL:2; Uint16 IN_MODE:2; Uint16 rsvd1:10; };
+union DBCTL_REG { Uint16 all; struct DBCTL_BITS bit; };
+/* a subset of the members, in C2000Ware's order */
+struct EPWM_REGS { union TBCTL_REG TBCTL; union TBPHS_HRPWM_GROUP TBPHS; Uint16 TBCTR; Uint16 TBPRD;
+                   union AQSFRC_REG AQSFRC; union AQCSFRC_REG AQCSFRC; union DBCTL_REG DBCTL; Uint16 DBRED;
+                   Uint16 DBFED; union ETSEL_REG ETSEL; union ETPS_REG ETPS; };
 extern volatile struct EPWM_REGS EPwm1Regs;
 extern volatile struct EPWM_REGS EPwm2Regs;
 extern volatile struct EPWM_REGS EPwm3Regs;
+
+/* DSP2833x_SysCtrl.h */
+struct PCLKCR0_BITS { Uint16 rsvd1:2; Uint16 TBCLKSYNC:1; Uint16 ADCENCLK:1; Uint16 I2CAENCLK:1;
+                      Uint16 SCICENCLK:1; Uint16 rsvd2:2; Uint16 SPIAENCLK:1; Uint16 rsvd3:1; Uint16 SCIAENCLK:1;
+                      Uint16 SCIBENCLK:1; Uint16 MCBSPAENCLK:1; Uint16 MCBSPBENCLK:1; Uint16 ECANAENCLK:1;
+                      Uint16 ECANBENCLK:1; };
+union PCLKCR0_REG { Uint16 all; struct PCLKCR0_BITS bit; };
+struct SYS_CTRL_REGS { union PCLKCR0_REG PCLKCR0; };
+extern volatile struct SYS_CTRL_REGS SysCtrlRegs;
 
 /* DSP2833x_Gpio.h */
 struct GPADAT_BITS { Uint16 GPIO0_15:16; Uint16 GPIO16_30:15; Uint16 GPIO31:1; };

@@ -8,5 +8,8 @@ void InitPieVectTable(void);
 void InitFlash(void);
 void InitAdc(void);
 void InitSciaGpio(void);
+void InitEPwm1Gpio(void);
+void InitEPwm2Gpio(void);
+void InitEPwm3Gpio(void);
 void MemCopy(Uint16 *SourceAddr, Uint16 *SourceEndAddr, Uint16 *DestAddr);
 #endif

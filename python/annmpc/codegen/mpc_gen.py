@@ -268,8 +268,8 @@ def _stage_lits(stage: dict) -> dict:
 def fixed_ops(opts: MPCOptions) -> dict:
     """Cost-model operations of one ``step`` of the fixed-point FS-MPC, statement by statement as
     mpc_fixed.c.j2 executes them (mixes = its ANNMPC_OPS annotations; checked against the
-    instrumented host build). Same search tree as float_ops. predict() = 3 x (__qmpy32 + add),
-    cost() = 4 shifts, 2 subtractions, 2 __qmpy32 and an add (plain: the bounds prove them in
+    instrumented host build). Same search tree as float_ops. predict() = 3 x (annmpc_qmpy32 + add),
+    cost() = 4 shifts, 2 subtractions, 2 annmpc_qmpy32 and an add (plain: the bounds prove them in
     range); both are static and assumed inlined."""
     h = int(opts.horizon)
     lam = bool(getattr(opts, "lambda_u", 0.0))
@@ -318,7 +318,7 @@ def _check_int32(arrays) -> None:
 class FixedMPCEmulator:
     """Bit-exact Python twin of the generated fixed-point FS-MPC: the same tree as the C, one
     level at a time as int64 numpy arrays of shape (2, 7, .., 7) (axis 0: alpha, beta), in the
-    C's operation order; every __qmpy32 result and partial sum is checked to be an int32 (the C
+    C's operation order; every annmpc_qmpy32 result and partial sum is checked to be an int32 (the C
     adds them as plain int32) once per step."""
 
     def __init__(self, ctx: dict):

@@ -15,7 +15,7 @@ table read). Nothing here was measured on a C28x: the report says so and tells h
 
 Counting conventions (ANNMPC_OPS annotations in codegen/*.c.j2, one mix per statement):
 locals live in registers; each array element, state field or non-immediate constant read is a
-load; ``acc += a * b`` is one MAC; ``annmpc_qmpy32`` is one inline ``__qmpy32`` (q32_mul, operand
+load; ``acc += a * b`` is one MAC; ``annmpc_qmpy32`` is one inline ``__IQxmpy`` (q32_mul, operand
 loads included); a saturating add is an add plus a clamp (i32_sat, MINL/MAXL); ``annmpc_clamp32``
 is one clamp; every counted-loop iteration is one loop_iter (no RPTB assumed); static helpers
 (table_tanh, predict, cost) are inlined; callee-saved register spills are not counted.
@@ -392,7 +392,7 @@ ASSUMPTIONS = (
     "Cycles are MODEL ESTIMATES (op counts x the cost table of the target file), not measurements: "
     "nothing here ran on a C28x.",
     "TI C2000 compiler, -O2 --float_support=fpu32 --fp_mode=relaxed; FPU32 single precision; static "
-    "helpers (table_tanh, predict, cost) inlined; annmpc_qmpy32 mapped to the inline __qmpy32 intrinsic.",
+    "helpers (table_tanh, predict, cost) inlined; annmpc_qmpy32 mapped to the inline __IQxmpy intrinsic (IMPYL/QMPYL + LSL64 or ASR64).",
     "Worst-case path of the step: every data-dependent branch is charged as taken (the ANN has none: "
     "its table tanh and its argmax are selects, so its step takes one path), counted loops are BANZ/B "
     "loops (no RPTB), callee-saved register spills not counted. Check in the listing that the argmax "
