@@ -187,7 +187,7 @@ def register(sub) -> None:
                    help="float ANN activation: table + linear interpolation (default) or libm tanhf")
     p.add_argument("--fixed-tanh", choices=("auto", "interp", "direct"), default="auto",
                    help="fixed-point ANN tanh: interp (256 lines, max error ~1e-4), direct (one read of a "
-                        "1,281-entry table, no interpolation: max error ~2e-3, 6 (q16) / 9 (q32) worst-case C28x "
+                        "1,281-entry table, no interpolation: max error ~2e-3, 7 (q16) / 9 (q32) worst-case C28x "
                         "cycles less per hidden unit) or auto (default: direct in q16, whose inputs' steps matter "
                         "more than the table's error, interp in q32)")
     p.add_argument("--margin", type=si_value(lo=0.5, hi=100.0, lo_open=False),
