@@ -64,12 +64,13 @@ static inline int32_t annmpc_sub32(int32_t a, int32_t b)
  * On the C28x this is the compiler's inline IQmath intrinsic __IQxmpy(a, b, 32 - q), the one
  * C2000Ware's IQmathLib.h builds _IQmpyIQX(A, IQA, B, IQB) on (N = GLOBAL_Q + 32 - IQA - IQB; the
  * IQmath guide, IQNmpyIQX: "32 bits" accuracy, no rounding, ~7 cycles, its example shifts by 33):
- * IMPYL P,XT + QMPYL ACC,XT give the 64-bit product in ACC:P, and LSL64 (q < 32) or ASR64 (q > 32)
- * by a constant leaves bits q+31..q in ACC, which is this floor shift. __qmpy32 is not used: the
+ * IMPYL P,XT + QMPYL ACC,XT give the 64-bit product in ACC:P, and a 64-bit shift by the constant
+ * (LSL64 for q < 32, ASR64 for q > 32; two where the count exceeds one immediate) leaves bits
+ * q+31..q in ACC, which is this floor shift. __qmpy32 is not used: the
  * reference (c28x-costs.md) has it as an MPYXU/MPYA sequence, not this exact product. The
  * portable form would be a run-time library call on the C28x (64-bit multiply). Callers
  * guarantee that the result fits (range analysis), so the truncation never bites. Check the
- * listing (-k) for IMPYL/QMPYL and one LSL64/ASR64 per product.
+ * listing (-k) for IMPYL/QMPYL and the 64-bit shift of each product.
  */
 #if defined(__TMS320C28XX__)
 #define annmpc_qmpy32(a, b, q) ((int32_t)__IQxmpy((a), (b), 32 - (q)))

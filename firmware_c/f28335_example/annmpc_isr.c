@@ -40,6 +40,11 @@
 #ifndef DEAD_BAND_COUNTS
 #define DEAD_BAND_COUNTS 150u
 #endif
+/* ADC sample-and-hold window: ACQ_PS + 1 ADC clocks (25 MHz here): set it for your sensors'
+ * source impedance. */
+#ifndef ADC_ACQ_PS
+#define ADC_ACQ_PS 3u
+#endif
 
 static ANNMPC_BOARD_CONTROLLER_STATE ctrl;     /* the controller's memory: one instance */
 static float vref_phase;                       /* reference angle, advanced by 2 pi f Ts per period */
@@ -99,6 +104,8 @@ __interrupt void adc_isr(void)
            adc(AdcRegs.ADCRESULT5, V_PER_COUNT), &in_f[2], &in_f[3]);       /* capacitor voltage vc */
     clarke(adc(AdcRegs.ADCRESULT6, A_PER_COUNT), adc(AdcRegs.ADCRESULT7, A_PER_COUNT),
            adc(AdcRegs.ADCRESULT8, A_PER_COUNT), &in_f[4], &in_f[5]);       /* load current io */
+    AdcRegs.ADCTRL2.bit.RST_SEQ1 = 1;              /* results read: ready for the next SOCA */
+    AdcRegs.ADCST.bit.INT_SEQ1_CLR = 1;
     /* reference in the rotation the controller was generated for (sinf/cosf: TI fastRTS) */
     sn = ANNMPC_BOARD_VREF_V * sinf(vref_phase);
     cs = ANNMPC_BOARD_VREF_V * cosf(vref_phase);
@@ -123,8 +130,6 @@ __interrupt void adc_isr(void)
 #endif
     apply_vector(u);
 
-    AdcRegs.ADCTRL2.bit.RST_SEQ1 = 1;
-    AdcRegs.ADCST.bit.INT_SEQ1_CLR = 1;
     PieCtrlRegs.PIEACK.all = PIEACK_GROUP1;
     GpioDataRegs.GPACLEAR.bit.GPIO31 = 1;          /* scope: ISR end */
 }
@@ -153,6 +158,11 @@ static void setup_leg(volatile struct EPWM_REGS *pwm, Uint16 phase_load, Uint16 
     pwm->DBCTL.bit.OUT_MODE = 3u;                  /* both edges delayed */
     pwm->DBRED = DEAD_BAND_COUNTS;
     pwm->DBFED = DEAD_BAND_COUNTS;
+    EALLOW;
+    pwm->TZCTL.bit.TZA = 2u;                       /* a trip (none is configured here: add yours, */
+    pwm->TZCTL.bit.TZB = 2u;                       /* TZSEL) forces both outputs low, not the reset */
+    EDIS;                                          /* value's high impedance */
+    pwm->TBCTR = 0u;
     pwm->TBCTL.bit.CTRMODE = 0u;                   /* up-count */
 }
 
@@ -162,7 +172,13 @@ void annmpc_adc_pwm_setup(void)
     PieVectTable.ADCINT = &adc_isr;
     GpioCtrlRegs.GPADIR.bit.GPIO31 = 1;            /* the timing pin */
     EDIS;
+    /* HSPCLK = 150 / (2 x 3) = 25 MHz, the ADC clock's maximum, as in TI's Example_2833xAdcSoc
+     * (InitSysCtrl leaves /2: 75 MHz, and InitAdc does not divide it further) */
+    EALLOW;
+    SysCtrlRegs.HISPCP.all = 3u;
+    EDIS;
     InitAdc();
+    AdcRegs.ADCTRL1.bit.ACQ_PS = ADC_ACQ_PS;
     AdcRegs.ADCTRL1.bit.SEQ_CASC = 1;              /* cascaded: one 16-state sequencer (SEQ1 alone has 8) */
     AdcRegs.ADCMAXCONV.all = 0x0008;               /* 9 conversions (ADCRESULT0..8) */
     AdcRegs.ADCCHSELSEQ1.all = 0x3210;             /* example channel map: ADCINA0..A7, then B0 */
@@ -177,6 +193,7 @@ void annmpc_adc_pwm_setup(void)
     InitEPwm2Gpio();
     InitEPwm3Gpio();
     EALLOW;
+    GpioCtrlRegs.GPAPUD.all |= 0x0000003FUL;       /* pull-ups off on GPIO0..5 (InitEPwmxGpio turns them on) */
     SysCtrlRegs.PCLKCR0.bit.TBCLKSYNC = 0;         /* hold the time bases while configuring */
     EDIS;
     setup_leg(&EPwm1Regs, 0u, 1u);                 /* master: no phase load, sync out at TBCTR = 0 */

@@ -100,10 +100,12 @@ struct AQSFRC_BITS { Uint16 ACTSFA:2; Uint16 OTSFA:1; Uint16 ACTSFB:2; Uint16 OT
 union AQSFRC_REG { Uint16 all; struct AQSFRC_BITS bit; };
 struct DBCTL_BITS { Uint16 OUT_MODE:2; Uint16 POLSEL:2; Uint16 IN_MODE:2; Uint16 rsvd1:10; };
 union DBCTL_REG { Uint16 all; struct DBCTL_BITS bit; };
+struct TZCTL_BITS { Uint16 TZA:2; Uint16 TZB:2; Uint16 rsvd:12; };
+union TZCTL_REG { Uint16 all; struct TZCTL_BITS bit; };
 /* a subset of the members, in C2000Ware's order */
 struct EPWM_REGS { union TBCTL_REG TBCTL; union TBPHS_HRPWM_GROUP TBPHS; Uint16 TBCTR; Uint16 TBPRD;
                    union AQSFRC_REG AQSFRC; union AQCSFRC_REG AQCSFRC; union DBCTL_REG DBCTL; Uint16 DBRED;
-                   Uint16 DBFED; union ETSEL_REG ETSEL; union ETPS_REG ETPS; };
+                   Uint16 DBFED; union TZCTL_REG TZCTL; union ETSEL_REG ETSEL; union ETPS_REG ETPS; };
 extern volatile struct EPWM_REGS EPwm1Regs;
 extern volatile struct EPWM_REGS EPwm2Regs;
 extern volatile struct EPWM_REGS EPwm3Regs;
@@ -114,7 +116,9 @@ struct PCLKCR0_BITS { Uint16 rsvd1:2; Uint16 TBCLKSYNC:1; Uint16 ADCENCLK:1; Uin
                       Uint16 SCIBENCLK:1; Uint16 MCBSPAENCLK:1; Uint16 MCBSPBENCLK:1; Uint16 ECANAENCLK:1;
                       Uint16 ECANBENCLK:1; };
 union PCLKCR0_REG { Uint16 all; struct PCLKCR0_BITS bit; };
-struct SYS_CTRL_REGS { union PCLKCR0_REG PCLKCR0; };
+struct HISPCP_BITS { Uint16 HSPCLK:3; Uint16 rsvd1:13; };
+union HISPCP_REG { Uint16 all; struct HISPCP_BITS bit; };
+struct SYS_CTRL_REGS { union HISPCP_REG HISPCP; union PCLKCR0_REG PCLKCR0; };
 extern volatile struct SYS_CTRL_REGS SysCtrlRegs;
 
 /* DSP2833x_Gpio.h */
@@ -123,7 +127,7 @@ union GPADAT_REG { Uint32 all; struct GPADAT_BITS bit; };
 struct GPIO_DATA_REGS { union GPADAT_REG GPADAT; union GPADAT_REG GPASET; union GPADAT_REG GPACLEAR;
                         union GPADAT_REG GPATOGGLE; };
 extern volatile struct GPIO_DATA_REGS GpioDataRegs;
-struct GPIO_CTRL_REGS { union GPADAT_REG GPADIR; };
+struct GPIO_CTRL_REGS { union GPADAT_REG GPADIR; union GPADAT_REG GPAPUD; };
 extern volatile struct GPIO_CTRL_REGS GpioCtrlRegs;
 
 /* DSP2833x_PieCtrl.h, DSP2833x_PieVect.h */
