@@ -4,8 +4,9 @@
  *
  *   ANNMPC_CYCLES_F28335   CPU timer 1 of the TMS320F28335, counting down at SYSCLKOUT
  *                          (150 MHz on the eZdsp): unit = CPU cycles. Needs DSP2833x_Device.h.
- *                          CPU timer 1 is free unless DSP/BIOS or an RTOS owns it; define
- *                          ANNMPC_CYCLES_F28335_TIMER to CpuTimer0Regs or CpuTimer2Regs otherwise.
+ *                          CPU timer 1 is free unless DSP/BIOS or an RTOS owns it (C2000Ware's
+ *                          DSP2833x_CpuTimers.h reserves timers 1 and 2 for them); define
+ *                          ANNMPC_CYCLES_F28335_TIMER to CpuTimer0Regs then.
  *   ANNMPC_CYCLES_DWT      the DWT cycle counter of a Cortex-M3/M4/M7 (DWT_CYCCNT): unit = core
  *                          clock cycles. (The emulated Cortex-M4F of `annmpc selftest` answers
  *                          a read of DWT_CYCCNT with the number of instructions executed.)

@@ -281,3 +281,75 @@ def test_selftest_and_pil_target_under_sanitizers(kit_options, tmp_path):
         assert struct.unpack_from("<H", out, 5 + ln)[0] == P.crc16(body)
         out, n = out[7 + ln:], n + 1
     assert n >= 300
+
+
+LINE_ERROR_HARNESS = r"""
+#include <stdio.h>
+#include "annmpc_pil_target.h"
+/* A UART stand-in: stdin holds hex bytes, and 'E' where the receiver saw a line error
+ * (framing / overrun / break), which the SCI-A hook reports as ANNMPC_PIL_LINE_ERROR. */
+int16_t annmpc_pil_getc(void)
+{
+    char tok[8];
+    unsigned v;
+    if (scanf("%7s", tok) != 1) {
+        return ANNMPC_PIL_EOF;
+    }
+    if (tok[0] == 'E') {
+        return ANNMPC_PIL_LINE_ERROR;
+    }
+    if (sscanf(tok, "%x", &v) != 1) {
+        return ANNMPC_PIL_EOF;
+    }
+    return (int16_t)(v & 0xFFu);
+}
+void annmpc_pil_putc(uint16_t byte) { (void)putchar((int)(byte & 0xFFu)); }
+void annmpc_pil_flush(void) { (void)fflush(stdout); }
+static annmpc_pil_target target;
+int main(void)
+{
+    annmpc_pil_target_init(&target);
+    annmpc_pil_target_serve(&target);
+    annmpc_pil_flush();
+    return 0;
+}
+"""
+
+
+def test_pil_target_drops_a_frame_with_a_line_error_and_serves_the_next(kit, tmp_path):
+    """A receive error (the SCI-A hook returns ANNMPC_PIL_LINE_ERROR after resetting the SCI)
+    drops the frame in progress; the target then serves the next frame, so the link stays up
+    (the host reports no reply for the lost one). Before, any negative byte ended serve() and the
+    board's link was dead until a reset."""
+    from annmpc.codegen import porting as P
+    from annmpc.verify import pil
+    m = read_manifest(kit)
+    harness = tmp_path / "harness.c"
+    harness.write_text(LINE_ERROR_HARNESS)
+    exe = tmp_path / "pil_custom"
+    srcs = [str(harness), str(kit / "annmpc_pil_target.c"), str(kit / "annmpc_selftest.c")]
+    srcs += [str(kit / s) for e in m["controllers"] for s in e["sources"]]
+    subprocess.run(["gcc", "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", f"-I{kit}", *srcs, "-o", str(exe), "-lm"],
+                   check=True, capture_output=True, timeout=300)
+    ins = struct.pack("<8i", *range(8))
+
+    def toks(b: bytes) -> list:
+        return [f"{x:02x}" for x in b]
+
+    hello1, hello2, hello4 = (toks(pil.frame(s, P.PIL_HELLO)) for s in (1, 2, 4))
+    step3 = toks(pil.frame(3, P.PIL_STEP, bytes([0]) + ins))
+    stream = (["E"] + hello1[:3] + ["E"] + hello1[3:] + hello2 + step3[:12] + ["E"] + step3[12:] + ["E"]
+              + hello4)
+    r = subprocess.run([str(exe)], input=" ".join(stream).encode(), capture_output=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    out, seqs = r.stdout, []
+    while out:
+        assert out[0] == P.PIL_SOF
+        ln = struct.unpack_from("<H", out, 1)[0]
+        assert struct.unpack_from("<H", out, 5 + ln)[0] == P.crc16(out[1:5 + ln])
+        seqs.append((out[3], out[4]))
+        out = out[7 + ln:]
+    # the interrupted frames' remainders are searched for a start byte and yield at most NAKs;
+    # both complete HELLOs are answered
+    hello_replies = [s for s, t in seqs if t == P.PIL_HELLO | 0x80]
+    assert hello_replies == [2, 4], seqs

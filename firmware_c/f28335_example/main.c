@@ -45,10 +45,14 @@ int main(void)
 
     /* the self-test: every controller against its golden vectors, the step timed by CPU timer 1 */
     annmpc_boot.mismatches = annmpc_selftest_run(&pil.selftest, annmpc_boot.results);
+#if !defined(ANNMPC_BOOT_PIL)
     if (annmpc_boot.mismatches != 0UL) {
         for (;;) {
         }                                          /* the port is wrong: never switch the inverter */
     }
+#endif
+    /* A PIL build never configures the ePWMs: it serves the link whatever the self-test found,
+     * so `annmpc selftest --targets pil` can report the mismatches. */
 
 #if defined(ANNMPC_BOOT_PIL)
     InitSciaGpio();                                /* GPIO28/29 as SCIRXDA/SCITXDA */

@@ -41,6 +41,12 @@ extern volatile struct CPUTIMER_REGS CpuTimer2Regs;
 
 /* DSP2833x_Sci.h */
 union SCI_ALL { Uint16 all; };
+struct SCICTL1_BITS { Uint16 RXENA:1; Uint16 TXENA:1; Uint16 SLEEP:1; Uint16 TXWAKE:1; Uint16 rsvd:1; Uint16 SWRESET:1;
+                      Uint16 RXERRINTENA:1; Uint16 rsvd1:9; };
+union SCICTL1_REG { Uint16 all; struct SCICTL1_BITS bit; };
+struct SCIRXST_BITS { Uint16 rsvd:1; Uint16 RXWAKE:1; Uint16 PE:1; Uint16 OE:1; Uint16 FE:1; Uint16 BRKDT:1;
+                      Uint16 RXRDY:1; Uint16 RXERROR:1; };
+union SCIRXST_REG { Uint16 all; struct SCIRXST_BITS bit; };
 struct SCICTL2_BITS { Uint16 TXINTENA:1; Uint16 RXBKINTENA:1; Uint16 rsvd:4; Uint16 TXEMPTY:1; Uint16 TXRDY:1;
                       Uint16 rsvd1:8; };
 union SCICTL2_REG { Uint16 all; struct SCICTL2_BITS bit; };
@@ -52,8 +58,8 @@ union SCIFFTX_REG { Uint16 all; struct SCIFFTX_BITS bit; };
 struct SCIFFRX_BITS { Uint16 RXFFIL:5; Uint16 RXFFIENA:1; Uint16 RXFFINTCLR:1; Uint16 RXFFINT:1; Uint16 RXFFST:5;
                       Uint16 RXFIFORESET:1; Uint16 RXFFOVRCLR:1; Uint16 RXFFOVF:1; };
 union SCIFFRX_REG { Uint16 all; struct SCIFFRX_BITS bit; };
-struct SCI_REGS { union SCI_ALL SCICCR; union SCI_ALL SCICTL1; Uint16 SCIHBAUD; Uint16 SCILBAUD;
-                  union SCICTL2_REG SCICTL2; union SCI_ALL SCIRXST; Uint16 SCIRXEMU; union SCIRXBUF_REG SCIRXBUF;
+struct SCI_REGS { union SCI_ALL SCICCR; union SCICTL1_REG SCICTL1; Uint16 SCIHBAUD; Uint16 SCILBAUD;
+                  union SCICTL2_REG SCICTL2; union SCIRXST_REG SCIRXST; Uint16 SCIRXEMU; union SCIRXBUF_REG SCIRXBUF;
                   Uint16 rsvd1; Uint16 SCITXBUF; union SCIFFTX_REG SCIFFTX; union SCIFFRX_REG SCIFFRX;
                   union SCI_ALL SCIFFCT; Uint16 rsvd2; Uint16 rsvd3; union SCI_ALL SCIPRI; };
 extern volatile struct SCI_REGS SciaRegs;
