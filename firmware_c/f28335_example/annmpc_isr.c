@@ -129,6 +129,10 @@ __interrupt void adc_isr(void)
     u = ANNMPC_BOARD_CONTROLLER_STEP(&ctrl, in_f);
 #endif
     apply_vector(u);
+    EALLOW;                                        /* service the watchdog (ServiceDog, inline: */
+    SysCtrlRegs.WDKEY = 0x0055u;                   /* that one is in flash) */
+    SysCtrlRegs.WDKEY = 0x00AAu;
+    EDIS;
 
     PieCtrlRegs.PIEACK.all = PIEACK_GROUP1;
     GpioDataRegs.GPACLEAR.bit.GPIO31 = 1;          /* scope: ISR end */
@@ -207,4 +211,18 @@ void annmpc_adc_pwm_setup(void)
     EDIS;
     PieCtrlRegs.PIEIER1.bit.INTx6 = 1;             /* ADCINT: PIE group 1, INT6 */
     IER |= M_INT1;
+
+    /* Watchdog (InitSysCtrl turned it off): a hung CPU would leave the last vector forced on the
+     * legs; with the watchdog on it resets the device instead, and the gate pins return to GPIO
+     * inputs (the gate drivers' own pull-downs must then keep the switches off). The ISR services
+     * it every period; it bites after 256 WDCLK = 4.4 ms (OSCCLK 30 MHz / 512), i.e. when the
+     * ADC interrupt has stopped. WDCR = 0x0028 as TI's Example_2833xWatchdog (WDCHK = 101, /1).
+     * Define ANNMPC_NO_WATCHDOG to debug with breakpoints: a longer halt would reset the device. */
+#if !defined(ANNMPC_NO_WATCHDOG)
+    EALLOW;
+    SysCtrlRegs.WDKEY = 0x0055u;
+    SysCtrlRegs.WDKEY = 0x00AAu;
+    SysCtrlRegs.WDCR = 0x0028u;
+    EDIS;
+#endif
 }

@@ -124,7 +124,7 @@ struct PCLKCR0_BITS { Uint16 rsvd1:2; Uint16 TBCLKSYNC:1; Uint16 ADCENCLK:1; Uin
 union PCLKCR0_REG { Uint16 all; struct PCLKCR0_BITS bit; };
 struct HISPCP_BITS { Uint16 HSPCLK:3; Uint16 rsvd1:13; };
 union HISPCP_REG { Uint16 all; struct HISPCP_BITS bit; };
-struct SYS_CTRL_REGS { union HISPCP_REG HISPCP; union PCLKCR0_REG PCLKCR0; };
+struct SYS_CTRL_REGS { union HISPCP_REG HISPCP; union PCLKCR0_REG PCLKCR0; Uint16 WDKEY; Uint16 WDCR; };
 extern volatile struct SYS_CTRL_REGS SysCtrlRegs;
 
 /* DSP2833x_Gpio.h */
