@@ -7,7 +7,7 @@
  * Conventions
  *   - Qn: an int32_t (or int16_t) x represents x / 2^n.
  *   - Right shifts of signed values are arithmetic (floor), as on the C28x (ASR/SFR) and on
- *     every compiler we test (gcc, clang). annmpc_static_check_asr() documents the assumption.
+ *     every compiler we test (gcc, clang): the bit-exact tests would catch any other behaviour.
  *   - Multiplies never overflow: the generator chooses every Q format from interval bounds over
  *     the declared input range, and the inputs are clamped to that range on entry
  *     (annmpc_clamp32). Sums, the repeated MACs' included, are plain int32 additions that the same
@@ -41,11 +41,17 @@ static inline int16_t annmpc_sat16(int32_t x)
     return (int16_t)x;
 }
 
-/* Clamp to [lo, hi] (the declared input range). */
+/* Clamp to [lo, hi] (the declared input range; lo <= hi). On the C28x MAXL then MINL, no branch
+ * (the intrinsics __lmax / __lmin, SPRU514): what the budget charges (i32_sat); a ternary compiles
+ * to compare-and-branch there. */
+#if defined(__TMS320C28XX__)
+#define annmpc_clamp32(x, lo, hi) ((int32_t)__lmin(__lmax((x), (lo)), (hi)))
+#else
 static inline int32_t annmpc_clamp32(int32_t x, int32_t lo, int32_t hi)
 {
     return (x < lo) ? lo : ((x > hi) ? hi : x);
 }
+#endif
 
 /* Saturating 32-bit addition and subtraction. */
 static inline int32_t annmpc_add32(int32_t a, int32_t b)

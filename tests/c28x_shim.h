@@ -6,6 +6,8 @@
  *   __IQxmpy(a, b, n)  (a * b) >> (32 - n) with the exact 64-bit product, floor, truncated to 32
  *                      bits (IMPYL/QMPYL, then LSL64 #n or ASR64 #-n: IQmathLib.h's _IQmpyIQX,
  *                      the IQmath guide's IQNmpyIQX; n from -30 to 32 here);
+ *   __lmax(a, b), __lmin(a, b)
+ *                      MAXL / MINL: the larger / smaller of two longs (SPRU514 intrinsics);
  *   __dmac(a, b, acc1, acc2, shift)
  *                      one DMAC ACC:P,loc32,*XAR7: a and b are pairs of int16 packed in a long
  *                      (SPRU514 "__dmac": res holds the sum over int arrays of length 2N, two
@@ -31,6 +33,11 @@ static inline int shim_iqxmpy(int a, int b, int n)
     return (int)(((long long)a * (long long)b) >> (32 - n));
 }
 #define __IQxmpy(a, b, n) shim_iqxmpy((a), (b), (n))
+
+static inline int shim_lmax(int a, int b) { return (b > a) ? b : a; }     /* MAXL: ACC = max */
+static inline int shim_lmin(int a, int b) { return (b < a) ? b : a; }     /* MINL: ACC = min */
+#define __lmax(a, b) shim_lmax((a), (b))
+#define __lmin(a, b) shim_lmin((a), (b))
 
 static inline void shim_dmac(int a, int b, int *acc1, int *acc2, int shift)
 {

@@ -8,7 +8,7 @@ tree as mpc.costs: one loop per level (:func:`levels`), level n predicting from 
 Fixed point (q32): inputs Q16 clamped to the declared range (|vc|, |vref| <= V_R,
 |if|, |io| <= I_R). Every intermediate quantity gets the Q format of its interval bound; every
 product c*v is one annmpc_qmpy32 with the coefficient stored in its own best Q and a shift that
-lands the term in the target's Q; sums saturate. Costs are int32 (Q_J), compared strictly
+lands the term in the target's Q; sums are plain int32 additions that the bounds prove in range. Costs are int32 (Q_J), compared strictly
 (first minimum wins), so nothing can overflow anywhere in the declared range (tests drive the
 extremes).
 """
