@@ -107,7 +107,7 @@ def float_ops(opts: MPCOptions) -> dict:
     nodes (predict vc, error, |e|^2, + the parent's cost from level 2 on, + the switching term);
     levels above the leaves also predict if; the 7^h leaves store and compare. ``opts`` may be any
     object with horizon, delay_comp, measured_io and lambda_u. Model constants are not FPU32
-    immediates (16-bit upper-half floats): each use is one load."""
+    immediates (16-bit upper-half floats): each use is one f32_const (MOVIZ + MOVXI at worst)."""
     h = int(opts.horizon)
     lam = bool(getattr(opts, "lambda_u", 0.0))
     ops = OpCounts()
@@ -115,21 +115,21 @@ def float_ops(opts: MPCOptions) -> dict:
     if opts.measured_io:
         ops.run(1, f32_load=2)
     else:
-        ops.run(1, f32_load=6, f32_add=4, f32_mul=2)             # io = if_prev - K_IO (vc - vc_prev)
+        ops.run(1, f32_load=4, f32_const=2, f32_add=4, f32_mul=2)   # io = if_prev - K_IO (vc - vc_prev)
     if opts.delay_comp or lam:
         ops.run(1, i32_load=1)                                   # u0 = s->applied
     if opts.delay_comp:
-        ops.run(1, table_lookup=2, f32_load=20, f32_mul=6, f32_mac=14)   # x(k+1), vref(k+2)
-    ops.run(h - 1, f32_load=4, f32_mul=2, f32_mac=2)             # target of each further level
+        ops.run(1, table_lookup=2, f32_const=20, f32_mul=6, f32_mac=14)  # x(k+1), vref(k+2)
+    ops.run(h - 1, f32_const=4, f32_mul=2, f32_mac=2)            # target of each further level
     for n in range(1, h + 1):
         nodes = 7 ** n
-        ops.run(nodes, loop_iter=1, f32_load=10, f32_mul=3, f32_mac=7, f32_add=2)   # vc', e, |e|^2
+        ops.run(nodes, loop_iter=1, f32_const=8, f32_load=2, f32_mul=3, f32_mac=7, f32_add=2)   # vc', e, |e|^2
         ops.run(nodes if n >= 2 else 0, f32_add=1)               # + cost of the parent
         if lam:
             ops.run(7 ** (n - 1), table_lookup=1)                # row of SW_COST per loop
             ops.run(nodes, f32_load=1, f32_add=1)                # + switching term
         if n < h:
-            ops.run(nodes, f32_load=10, f32_mul=2, f32_mac=6)    # if'
+            ops.run(nodes, f32_const=8, f32_load=2, f32_mul=2, f32_mac=6)   # if'
     ops.run(7 ** h, f32_store=1)                                 # cost[]
     # "first minimum wins": (l1 == 0 && l2 == 0 ...) || j < best, short-circuit per leaf index
     for p in range(1, h + 1):                                    # first non-zero index at level p
@@ -274,14 +274,14 @@ def fixed_ops(opts: MPCOptions) -> dict:
     h = int(opts.horizon)
     lam = bool(getattr(opts, "lambda_u", 0.0))
     ops = OpCounts()
-    predict = {"q32_mul": 3, "i32_add": 3}
+    predict = {"q32_mul": 3, "q32_const": 3, "i32_add": 3}
     cost = {"i32_shift": 4, "i32_add": 3, "q32_mul": 2}
-    rotate = {"q32_mul": 4, "i32_add": 2}
+    rotate = {"q32_mul": 4, "q32_const": 4, "i32_add": 2}
     ops.run(1, call_return=1, i32_load=6, i32_sat=6, i32_store=5)    # clamp inputs, state update, applied
     if opts.measured_io:
         ops.run(1, i32_load=2, i32_sat=2)
     else:
-        ops.run(1, i32_load=4, i32_shift=2, i32_add=4, q32_mul=2, i32_sat=2)   # io estimate, clamped
+        ops.run(1, i32_load=4, i32_shift=2, i32_add=4, q32_mul=2, q32_const=2, i32_sat=2)   # io estimate, clamped
     if opts.delay_comp or lam:
         ops.run(1, i32_load=1)                                   # u0 = s->applied
     if opts.delay_comp:

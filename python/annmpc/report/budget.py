@@ -79,6 +79,7 @@ def load_target(name: str = DEFAULT_TARGET) -> dict:
 # must price each one. Other [ops.*] entries (rptb_setup, f32_i2f, ...) are optional.
 REQUIRED_OPS = ("f32_mac", "f32_mul", "f32_add", "f32_cmp", "f32_minmax", "f32_abs", "f32_load", "f32_store", "f32_mov", "f32_f2i",
                 "f32_div", "f32_tanh_libm", "q16_mac", "q16_dmac", "q32_mac", "q32_qmacl", "i64_mul_rts", "q32_mul",
+                "f32_const", "q32_const",
                 "i32_add", "i32_cmp", "i32_min", "i32_sat", "i32_shift", "i32_load", "i32_store", "i32_mov",
                 "ptr_load", "rpt_setup", "table_lookup", "branch_taken", "branch_not_taken", "loop_iter",
                 "call_return", "isr_entry_exit")
