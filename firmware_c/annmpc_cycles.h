@@ -18,6 +18,8 @@
  * Every hook gives a 32-bit reading; ANNMPC_CYCLES_ELAPSED(t0, t1) is the ticks from t0 to t1
  * with modulo-2^32 arithmetic (one wrap-around is harmless). ANNMPC_CYCLES_START() sets the
  * counter running once, before the first reading.
+ * annmpc_cycles_overhead() measures the hook's own two-read cost and annmpc_cycles_net()
+ * subtracts it from an interval: the self-test and the PIL target both report net counts.
  */
 #ifndef ANNMPC_CYCLES_H
 #define ANNMPC_CYCLES_H
@@ -87,5 +89,27 @@ static inline uint32_t annmpc_cycles_host_ns(void)
 #define ANNMPC_CYCLES_ELAPSED(t0, t1) ((uint32_t)((uint32_t)(t1) - (uint32_t)(t0)))
 #define ANNMPC_CYCLES_UNIT ANNMPC_CYCLES_UNIT_NONE
 #endif
+
+/* The hook's own cost: the smallest of a few back-to-back readings (call after START). */
+static inline uint32_t annmpc_cycles_overhead(void)
+{
+    uint32_t best = 0xFFFFFFFFUL;
+    uint16_t i;
+    for (i = 0u; i < 8u; i++) {
+        uint32_t t0 = ANNMPC_CYCLES_NOW();
+        uint32_t t1 = ANNMPC_CYCLES_NOW();
+        uint32_t d = ANNMPC_CYCLES_ELAPSED(t0, t1);
+        if (d < best) {
+            best = d;
+        }
+    }
+    return best;
+}
+
+/* A timed interval less the hook's own cost (0 if it was shorter). */
+static inline uint32_t annmpc_cycles_net(uint32_t elapsed, uint32_t overhead)
+{
+    return (elapsed > overhead) ? elapsed - overhead : 0UL;
+}
 
 #endif /* ANNMPC_CYCLES_H */

@@ -241,6 +241,20 @@ def test_f28335_linker_file_puts_the_isr_controller_and_initflash_in_ram(kit):
     assert objs == [(f"*{name}.*obj", "(.text)"), (f"*{name}.*obj", "(.econst)")], objs
 
 
+def _reply_frames(out: bytes) -> list:
+    """(SEQ, TYPE) of each frame in a PIL target's output, every frame checked to parse: start
+    byte, length, CRC."""
+    from annmpc.codegen import porting as P
+    frames = []
+    while out:
+        assert out[0] == P.PIL_SOF
+        ln = struct.unpack_from("<H", out, 1)[0]
+        assert struct.unpack_from("<H", out, 5 + ln)[0] == P.crc16(out[1:5 + ln])
+        frames.append((out[3], out[4]))
+        out = out[7 + ln:]
+    return frames
+
+
 # ------------------------------------------------------------------ sanitizers
 def test_selftest_and_pil_target_under_sanitizers(kit_options, tmp_path):
     """ASan + UBSan: the self-test passes, and the PIL target's parser survives random bytes mixed
@@ -273,14 +287,7 @@ def test_selftest_and_pil_target_under_sanitizers(kit_options, tmp_path):
                       + valid[k % len(valid)] for k in range(300))
     r = subprocess.run([str(tgt)], input=stream, capture_output=True, timeout=300, env=_env())
     assert r.returncode == 0 and b"runtime error" not in r.stderr, r.stderr[-2000:]
-    out, n = r.stdout, 0
-    while out:                                   # every reply parses: SOF, length, CRC
-        assert out[0] == P.PIL_SOF
-        ln = struct.unpack_from("<H", out, 1)[0]
-        body = out[1:5 + ln]
-        assert struct.unpack_from("<H", out, 5 + ln)[0] == P.crc16(body)
-        out, n = out[7 + ln:], n + 1
-    assert n >= 300
+    assert len(_reply_frames(r.stdout)) >= 300
 
 
 LINE_ERROR_HARNESS = r"""
@@ -342,13 +349,7 @@ def test_pil_target_drops_a_frame_with_a_line_error_and_serves_the_next(kit, tmp
               + hello4)
     r = subprocess.run([str(exe)], input=" ".join(stream).encode(), capture_output=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    out, seqs = r.stdout, []
-    while out:
-        assert out[0] == P.PIL_SOF
-        ln = struct.unpack_from("<H", out, 1)[0]
-        assert struct.unpack_from("<H", out, 5 + ln)[0] == P.crc16(out[1:5 + ln])
-        seqs.append((out[3], out[4]))
-        out = out[7 + ln:]
+    seqs = _reply_frames(r.stdout)
     # the interrupted frames' remainders are searched for a start byte and yield at most NAKs;
     # both complete HELLOs are answered
     hello_replies = [s for s, t in seqs if t == P.PIL_HELLO | 0x80]

@@ -83,6 +83,15 @@ static void apply_vector(uint16_t index)
     EPwm3Regs.AQCSFRC.bit.CSFA = (s & 1u) ? 2u : 1u;   /* B outputs: complementary, from the dead band */
 }
 
+/* C2000Ware's ServiceDog, inlined here: that one runs from flash. */
+static inline void service_watchdog(void)
+{
+    EALLOW;
+    SysCtrlRegs.WDKEY = 0x0055u;
+    SysCtrlRegs.WDKEY = 0x00AAu;
+    EDIS;
+}
+
 #if defined(__TMS320C28XX__)
 #pragma CODE_SECTION(adc_isr, "ramfuncs")
 #endif
@@ -129,10 +138,7 @@ __interrupt void adc_isr(void)
     u = ANNMPC_BOARD_CONTROLLER_STEP(&ctrl, in_f);
 #endif
     apply_vector(u);
-    EALLOW;                                        /* service the watchdog (ServiceDog, inline: */
-    SysCtrlRegs.WDKEY = 0x0055u;                   /* that one is in flash) */
-    SysCtrlRegs.WDKEY = 0x00AAu;
-    EDIS;
+    service_watchdog();
 
     PieCtrlRegs.PIEACK.all = PIEACK_GROUP1;
     GpioDataRegs.GPACLEAR.bit.GPIO31 = 1;          /* scope: ISR end */
@@ -219,9 +225,8 @@ void annmpc_adc_pwm_setup(void)
      * ADC interrupt has stopped. WDCR = 0x0028 as TI's Example_2833xWatchdog (WDCHK = 101, /1).
      * Define ANNMPC_NO_WATCHDOG to debug with breakpoints: a longer halt would reset the device. */
 #if !defined(ANNMPC_NO_WATCHDOG)
+    service_watchdog();
     EALLOW;
-    SysCtrlRegs.WDKEY = 0x0055u;
-    SysCtrlRegs.WDKEY = 0x00AAu;
     SysCtrlRegs.WDCR = 0x0028u;
     EDIS;
 #endif
