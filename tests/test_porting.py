@@ -208,6 +208,8 @@ def test_cli_sil_target_cortex_m4(kit):
 
 # ------------------------------------------------------------------ the F28335 example
 SHIM = ROOT / "tests" / "f28335_shim"
+F28335_FLAGS = ["-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-DANNMPC_F28335_SHIM", "-DANNMPC_PIL_F28335_SCIA",
+                "-DANNMPC_CYCLES_F28335", f"-I{SHIM}"]
 
 
 def test_f28335_example_compiles_under_the_shim(kit, tmp_path):
@@ -217,13 +219,73 @@ def test_f28335_example_compiles_under_the_shim(kit, tmp_path):
     ex = ROOT / "firmware_c" / "f28335_example"
     srcs = [ex / "main.c", ex / "annmpc_isr.c", kit / "annmpc_pil_target.c", kit / "annmpc_selftest.c"]
     srcs += [kit / s for e in read_manifest(kit)["controllers"] for s in e["sources"]]
-    flags = ["-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-DANNMPC_F28335_SHIM", "-DANNMPC_PIL_F28335_SCIA",
-             "-DANNMPC_CYCLES_F28335", f"-I{SHIM}", f"-I{kit}", f"-I{ex}", "-c"]
+    flags = F28335_FLAGS + ["-DANNMPC_BOARD_ACCEPT_DELAY", f"-I{kit}", f"-I{ex}", "-c"]     # its paper network
     for s in srcs:
         p = subprocess.run(["gcc", *flags, str(s), "-o", str(tmp_path / (s.stem + ".o"))], capture_output=True,
                            text=True)
         assert p.returncode == 0, (s.name, p.stderr[-2000:])
     assert (ex / "F28335_annmpc.cmd").is_file() and "ramfuncs" in (ex / "F28335_annmpc.cmd").read_text()
+
+
+def test_f28335_isr_warns_when_its_controller_is_not_built_for_the_one_period_delay(kit, kit_options, tmp_path):
+    """The example ISR applies each decision at the start of the next period: annmpc_board.h says
+    which controllers are built for that (the FS-MPC with --delay-comp, a network trained with the
+    delay), and the ISR warns at compile time about one that is not."""
+    import re
+    isr = ROOT / "firmware_c" / "f28335_example" / "annmpc_isr.c"
+
+    def compile_isr(d, *defines):
+        return subprocess.run(["gcc", *F28335_FLAGS, *defines, f"-I{d}", f"-I{isr.parent}", "-c", str(isr), "-o",
+                               str(tmp_path / "isr.o")], capture_output=True, text=True)
+
+    def delay_flags(d):
+        return dict(re.findall(r"#define (ANNMPC_\w+)_DELAY_COMPENSATED (\d)", (d / "annmpc_board.h").read_text()))
+
+    assert delay_flags(kit) == {"ANNMPC_ANN_F32": "0", "ANNMPC_ANN_Q32": "0", "ANNMPC_ANN_Q16": "0",
+                                "ANNMPC_MPC_F32": "0", "ANNMPC_MPC_Q32": "0"}
+    assert delay_flags(kit_options)["ANNMPC_MPC_Q32"] == "1" and delay_flags(kit_options)["ANNMPC_ANN_Q32"] == "0"
+    from annmpc.codegen import porting
+    m = read_manifest(kit)
+    m["model"]["computation_delay"] = True              # a network trained with the delay (hardware profile)
+    assert {r["name"]: r["delay_comp"] for r in porting.board_context(m)["controllers"]} == {
+        "annmpc_ann_f32": 1, "annmpc_ann_q32": 1, "annmpc_ann_q16": 1, "annmpc_mpc_f32": 0, "annmpc_mpc_q32": 0}
+    p = compile_isr(kit)                                # the default: the paper network, no delay compensation
+    assert p.returncode != 0 and "not built for a decision applied one period late" in p.stderr, p.stderr[-2000:]
+    assert compile_isr(kit, "-DANNMPC_BOARD_ACCEPT_DELAY").returncode == 0
+    mpc = [f"-DANNMPC_BOARD_CONTROLLER_{k}={v}" for k, v in (
+        ("HEADER", "ANNMPC_MPC_Q32_HEADER"), ("STATE", "annmpc_mpc_q32_state"), ("INIT", "annmpc_mpc_q32_init"),
+        ("STEP", "annmpc_mpc_q32_step"), ("FIXED", "1"), ("INPUT_SCALE", "ANNMPC_MPC_Q32_INPUT_SCALE"),
+        ("ROTATION_PAPER", "ANNMPC_MPC_Q32_ROTATION_PAPER"))]
+    p = compile_isr(kit_options, *mpc, "-DANNMPC_BOARD_CONTROLLER_DELAY_COMPENSATED=ANNMPC_MPC_Q32_DELAY_COMPENSATED")
+    assert p.returncode == 0, p.stderr[-2000:]          # the delay-compensated FS-MPC: no warning
+    p = compile_isr(kit_options, *mpc)                  # overridden without saying: warned
+    assert p.returncode != 0 and "not built for a decision applied one period late" in p.stderr
+
+
+def test_golden_tables_size_is_what_a_compiler_allocates_and_fits_the_example_flash_range(kit, tmp_path):
+    """The manifest's C28x size of each controller's golden tables (16-bit words) equals the
+    arrays a compiler allocates for annmpc_golden.h (host bytes / 2: uint16 is one word, int32
+    and float two), and the default 256 steps fit the F28335 example's largest const range, the
+    figure `annmpc firmware` checks against."""
+    import re
+    from annmpc.codegen import porting
+    obj = tmp_path / "st.o"
+    subprocess.run(["gcc", "-std=c99", "-O0", "-c", f"-I{kit}", str(kit / "annmpc_selftest.c"), "-o", str(obj)],
+                   check=True)
+    syms = subprocess.run(["nm", "-S", str(obj)], capture_output=True, text=True, check=True).stdout.split()
+    st = read_manifest(kit)["porting_kit"]["selftest"]
+    total = 0
+    for name, g in st["controllers"].items():
+        size = sum(int(syms[i + 1], 16) for i in range(len(syms) - 3)
+                   if syms[i + 2] in "rR" and syms[i + 3].startswith(name.upper() + "_"))
+        assert size > 0 and size == 2 * g["c28x_words"], (name, size, g["c28x_words"])
+        total += g["c28x_words"]
+    assert st["c28x_words"] == total
+    cmd = re.sub(r"/\*.*?\*/", "", (ROOT / "firmware_c" / "f28335_example" / "F28335_annmpc.cmd").read_text(), flags=re.S)
+    lengths = {m[0]: int(m[1], 16) for m in re.findall(r"(\w+)\s*:\s*origin\s*=\s*0x\w+,\s*length\s*=\s*(0x\w+)", cmd)}
+    ranges = re.search(r"\.econst\s*:\s*>>?\s*([\w\s|]+),\s*PAGE", cmd).group(1).split("|")
+    assert max(lengths[r.strip()] for r in ranges) == porting.F28335_EXAMPLE_CONST_WORDS
+    assert total <= porting.F28335_EXAMPLE_CONST_WORDS
 
 
 def test_f28335_linker_file_puts_the_isr_controller_and_initflash_in_ram(kit):

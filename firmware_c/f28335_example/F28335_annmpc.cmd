@@ -21,6 +21,15 @@
  *     the linker's .map file that the ramfuncs output section lists that object's .text and
  *     .econst: if it does not, the controller runs from flash and the budget's "flash" column
  *     applies, not the "RAM" one.
+ * .econst: the self-test's golden tables (annmpc_golden.h, in annmpc_selftest.c) are one input
+ * section of about 47K words at the default 256 steps per controller (`make firmware` prints
+ * the size; the self-test includes them only where it runs). Unless the compiler puts each array
+ * in its own subsection (--gen_data_subsections), the linker cannot split them across ranges
+ * (">>" splits between input sections only), so sectors H, G and F form one 96K-word range.
+ * The ISR controller's .text and .econst run from RAM; the ISR's other callees do not unless
+ * they are inlined: C2000Ware's fastRTS sinf/cosf (called each period for the reference) and
+ * annmpc_isr.obj's .econst (apply_vector's table) stay in flash here. Add them to ramfuncs
+ * (check the .map file) if that time matters: the budget's figures are the controller's alone.
  * The activations live on the stack in M0/M1 (a hardware network's input vector in its state,
  * ctrl.x, in .ebss: L2..L3), so the two operands of every repeated MAC come from different RAM
  * blocks. This is what the budget's "RAM" column assumes. COFF ABI, as C2000Ware's f2833x
@@ -31,13 +40,11 @@ MEMORY
 {
 PAGE 0 :   /* program */
    RAML0L1    : origin = 0x008000, length = 0x002000     /* ramfuncs (run) */
-   FLASHH     : origin = 0x300000, length = 0x008000
-   FLASHG     : origin = 0x308000, length = 0x008000
-   FLASHF     : origin = 0x310000, length = 0x008000
+   FLASHFGH   : origin = 0x300000, length = 0x018000     /* sectors H, G, F: const data */
    FLASHE     : origin = 0x318000, length = 0x008000
    FLASHD     : origin = 0x320000, length = 0x008000     /* ramfuncs (load) */
    FLASHC     : origin = 0x328000, length = 0x008000
-   FLASHB     : origin = 0x330000, length = 0x008000     /* golden vectors of the self-test */
+   FLASHB     : origin = 0x330000, length = 0x008000
    FLASHA     : origin = 0x338000, length = 0x007F80
    CSM_RSVD   : origin = 0x33FF80, length = 0x000076
    BEGIN      : origin = 0x33FFF6, length = 0x000002     /* boot to flash jumps here */
@@ -69,7 +76,7 @@ SECTIONS
                 RUN_START(_RamfuncsRunStart), PAGE = 0
    csmpasswds : > CSM_PWL,    PAGE = 0
    csm_rsvd   : > CSM_RSVD,   PAGE = 0
-   .econst    : >> FLASHB | FLASHG | FLASHH, PAGE = 0     /* in flash (page 0 for the flash programmer); the golden tables are large */
+   .econst    : >> FLASHFGH | FLASHB, PAGE = 0     /* in flash (page 0 for the flash programmer) */
    .switch    : > FLASHA,     PAGE = 0
    .stack     : > RAMM0M1,    PAGE = 1
    .ebss      : > RAML2L3,    PAGE = 1

@@ -18,8 +18,20 @@
 #include ANNMPC_BOARD_CONTROLLER_HEADER
 #include "annmpc_isr.h"
 
-/* Analog front end (example values: replace them with your sensor gains). The default full
- * scale is the controller's declared range (annmpc_board.h), the least the front end needs. */
+/* This ISR applies each decision one period late (apply_vector: the legs switch at the start of
+ * the next period), as every DSP that computes within the period does. Controllers built for
+ * that: the hardware profile's network (make firmware PROFILE=hardware) and the FS-MPC with
+ * --delay-comp. The paper's network and the FS-MPC without --delay-comp assume the decision is
+ * applied at once: `annmpc sil --delay` shows what the delay costs them. */
+#if !defined(ANNMPC_BOARD_CONTROLLER_DELAY_COMPENSATED) || !ANNMPC_BOARD_CONTROLLER_DELAY_COMPENSATED
+#ifndef ANNMPC_BOARD_ACCEPT_DELAY
+#warning "the ISR's controller was not built for a decision applied one period late: regenerate it with make firmware PROFILE=hardware (ANN) or --delay-comp (FS-MPC), or define ANNMPC_BOARD_ACCEPT_DELAY"
+#endif
+#endif
+
+/* Analog front end (example values: replace them with your sensor gains). The defaults are
+ * placeholders: voltages +-Vdc full scale, currents +-Vdc/5 A (100 A at 500 V); the controller's
+ * declared ranges (annmpc_board.h, _V_RANGE and _I_RANGE) are what it clamps its inputs to. */
 #ifndef ADC_MID
 #define ADC_MID      2048.0f
 #endif

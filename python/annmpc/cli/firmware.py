@@ -2,6 +2,7 @@
 content hash under ``--cache`` (default build/cache); the C is written atomically."""
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from ..errors import ConfigError
@@ -37,6 +38,7 @@ def _hardware_spec(a, params):
 
 
 def cmd_firmware(a) -> int:
+    from ..codegen import porting
     from ..codegen.firmware import FirmwareOptions
     from ..codegen.mpc_gen import declared_ranges
     from ..control.ann import check_use, load_model_file
@@ -102,12 +104,18 @@ def cmd_firmware(a) -> int:
                                      steps=a.golden_steps)
     except ValueError as e:           # range analysis cannot fit a format: a user-visible limit
         raise ConfigError(f"code generation failed: {e}") from None
+    words = manifest["porting_kit"]["selftest"]["c28x_words"]
+    room = porting.F28335_EXAMPLE_CONST_WORDS
+    if words > room:
+        print(f"warning: the golden tables ({words:,} words) do not fit one flash range of the F28335 example's linker "
+              f"file ({room:,}): use --golden-steps {a.golden_steps * room // words} or fewer for a self-test on that "
+              f"board", file=sys.stderr)
     rounds = model.meta.get("hardware", {}).get("rounds")          # a hardware network's DAgger rounds
     test_acc = (rounds[-1] if rounds else model.meta.get("training", {}).get("metrics", {})).get("test_accuracy")
     if a.json:
         print_json({"out": str(a.out), "model_file": str(mpath), "profile": model.profile, "network": model.shape_text,
                     "test_accuracy": test_acc, "expert": model.expert or {"kind": "fsmpc", **mpc.to_dict()},
-                    "plant": params.to_dict(), "rounds": rounds,
+                    "plant": params.to_dict(), "rounds": rounds, "golden_c28x_words": words,
                     "controllers": [{k: c[k] for k in ("name", "kind", "arithmetic", "ops")}
                                     for c in manifest["controllers"]],
                     "files": manifest["files"]})
@@ -127,6 +135,7 @@ def cmd_firmware(a) -> int:
     print(f"  porting kit: annmpc_selftest.c with {sum(g['steps'] for g in st.values())} golden steps "
           f"({a.golden_steps} per controller; float32 near ties left out: {ties}), annmpc_pil_target.c, "
           f"annmpc_board.h; firmware sha256 {manifest['firmware_sha256'][:16]}...")
+    print(f"  golden tables: {words:,} words of C28x flash (the F28335 example's largest const range: {room:,})")
     if "tanh_table_decision_agreement" in manifest:
         print(f"  table tanh: max error {manifest['model']['tanh_max_error']:.2e}, decisions equal to exact tanh "
               f"on {100 * manifest['tanh_table_decision_agreement']:.3f} % of the training inputs")

@@ -26,6 +26,11 @@ PIL_NAK = 0x7F
 PIL_NAK_CODES = {1: "CRC mismatch", 2: "bad length", 3: "unknown message type", 4: "bad controller index"}
 PIL_MAX_IN = 33                  # largest host -> target payload (STEP: index + 8 x 4 bytes)
 PIL_TARGET_NAME_LEN = 16
+# The F28335 example's largest flash range for const data (F28335_annmpc.cmd, FLASHFGH: sectors
+# H, G and F, 3 x 32K words). annmpc_selftest.c's golden tables are one input section unless the
+# compiler splits them (--gen_data_subsections), and the linker splits an output section only
+# between input sections: they must fit one range.
+F28335_EXAMPLE_CONST_WORDS = 0x18000
 RESULT_FIELDS = ("steps", "mismatches", "first_mismatch", "cycles_min", "cycles_max", "cycles_total", "unit")
 CYCLE_UNITS = {0: "none", 1: "cycles", 2: "ns", 3: "ticks"}
 
@@ -85,11 +90,15 @@ def board_context(manifest: dict) -> dict:
     p = manifest["plant"]
     ctls = manifest["controllers"]
     default = next((e for e in ctls if e["kind"] == "ann" and e["arithmetic"] == "fixed"), ctls[0])
-    model_rot = (manifest.get("model") or {}).get("rotation") or p["rotation"]
+    model = manifest.get("model") or {}
+    model_rot = model.get("rotation") or p["rotation"]
     rows = []
     for e in ctls:
         rot = model_rot if e["kind"] == "ann" else p["rotation"]
+        # built for a decision applied one period late: the network's training plant, the FS-MPC's options
+        delayed = model.get("computation_delay") if e["kind"] == "ann" else manifest["mpc_options"]["delay_comp"]
         rows.append({"P": _upper(e["name"]), "name": e["name"], "header": e["header"], "fixed": e["arithmetic"] == "fixed",
+                     "delay_comp": int(bool(delayed)),
                      "rotation_paper": int(rot == "paper"), "scale": c_float(e["inputs"][0]["scale"]),
                      "v_range": c_float(e["input_range"][2]), "i_range": c_float(e["input_range"][0])})
     return {"plant": {k: c_float(float(p[k])) for k in ("Ts", "f", "Vref", "Vdc", "L", "C")},
@@ -124,6 +133,7 @@ def add_porting_kit(bundle, golden_sets) -> None:
         bundle.files[h] = (firmware_dir() / h).read_text(encoding="utf-8")
     m["porting_kit"] = {
         "files": list(PORTING_FILES), "selftest": {"entry": "annmpc_selftest_run", "header": "annmpc_selftest.h",
-                                                   "controllers": {g.name: g.summary() for g in golden_sets}},
+                                                   "controllers": {g.name: g.summary() for g in golden_sets},
+                                                   "c28x_words": sum(g.c28x_words for g in golden_sets)},
         "pil": {"version": PIL_VERSION, "source": "annmpc_pil_target.c", "header": "annmpc_pil_target.h"},
         "board_header": "annmpc_board.h", "cycles_header": "annmpc_cycles.h"}

@@ -65,9 +65,20 @@ class GoldenSet:
     def steps(self) -> int:
         return int(len(self.decisions))
 
+    @property
+    def c28x_words(self) -> int:
+        """Size of its tables on the C28x, in 16-bit words (uint16 1 word; int32, uint32, float 2)."""
+        n = self.steps
+        words = 2 * len(self.segments) + 2 * int(np.size(self.inputs)) + n
+        if self.mode == "full":
+            words += 2 * int(np.size(self.debug)) + (0 if self.bound is None else 2 * int(np.size(self.bound)))
+        else:                   # hash: one uint32 per step; sum: the float sum and its bound
+            words += 2 * n * (1 if self.mode == "hash" else 2)
+        return words
+
     def summary(self) -> dict:
         return {"steps": self.steps, "mode": self.mode, "debug_length": self.debug_length,
-                "ties_left_out": self.ties_left_out, "segments": self.segments}
+                "ties_left_out": self.ties_left_out, "segments": self.segments, "c28x_words": self.c28x_words}
 
 
 def recordings(params: SystemParams, model, mpc_options, kinds, steps: int = STEPS) -> dict:
