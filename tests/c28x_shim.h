@@ -25,27 +25,32 @@
 #ifndef ANNMPC_C28X_SHIM_H
 #define ANNMPC_C28X_SHIM_H
 /* No #include: the shim is force-included before cffi's own preamble, which must see the system
- * headers first. int is 32 bits, short 16, long long 64 on the hosts the tests run on (x86-64,
- * aarch64 Linux), so these are int32_t, int16_t/uint16_t and int64_t. */
+ * headers first. The compiler's own width macros (gcc, clang) name the types, so the shim is right
+ * where int is 16 bits as on the C28x (clang --target=msp430: long is the 32-bit type) as well as
+ * on the 64-bit hosts the tests run the code on. */
+typedef __INT16_TYPE__ shim_i16;
+typedef __INT32_TYPE__ shim_i32;
+typedef __UINT32_TYPE__ shim_u32;
+typedef __INT64_TYPE__ shim_i64;
 
-static inline int shim_iqxmpy(int a, int b, int n)
+static inline shim_i32 shim_iqxmpy(shim_i32 a, shim_i32 b, int n)
 {
-    return (int)(((long long)a * (long long)b) >> (32 - n));
+    return (shim_i32)(((shim_i64)a * (shim_i64)b) >> (32 - n));
 }
 #define __IQxmpy(a, b, n) shim_iqxmpy((a), (b), (n))
 
-static inline int shim_lmax(int a, int b) { return (b > a) ? b : a; }     /* MAXL: ACC = max */
-static inline int shim_lmin(int a, int b) { return (b < a) ? b : a; }     /* MINL: ACC = min */
+static inline shim_i32 shim_lmax(shim_i32 a, shim_i32 b) { return (b > a) ? b : a; }     /* MAXL: ACC = max */
+static inline shim_i32 shim_lmin(shim_i32 a, shim_i32 b) { return (b < a) ? b : a; }     /* MINL: ACC = min */
 #define __lmax(a, b) shim_lmax((a), (b))
 #define __lmin(a, b) shim_lmin((a), (b))
 
-static inline void shim_dmac(int a, int b, int *acc1, int *acc2, int shift)
+static inline void shim_dmac(shim_i32 a, shim_i32 b, shim_i32 *acc1, shim_i32 *acc2, int shift)
 {
-    short a_hi = (short)((unsigned)a >> 16), a_lo = (short)((unsigned)a & 0xFFFFu);
-    short b_hi = (short)((unsigned)b >> 16), b_lo = (short)((unsigned)b & 0xFFFFu);
+    shim_i16 a_hi = (shim_i16)((shim_u32)a >> 16), a_lo = (shim_i16)((shim_u32)a & 0xFFFFu);
+    shim_i16 b_hi = (shim_i16)((shim_u32)b >> 16), b_lo = (shim_i16)((shim_u32)b & 0xFFFFu);
     (void)shift;
-    *acc1 = (int)((unsigned)*acc1 + (unsigned)((int)a_hi * (int)b_hi));
-    *acc2 = (int)((unsigned)*acc2 + (unsigned)((int)a_lo * (int)b_lo));
+    *acc1 = (shim_i32)((shim_u32)*acc1 + (shim_u32)((shim_i32)a_hi * (shim_i32)b_hi));
+    *acc2 = (shim_i32)((shim_u32)*acc2 + (shim_u32)((shim_i32)a_lo * (shim_i32)b_lo));
 }
 #define __dmac(a, b, acc1, acc2, shift) shim_dmac((a), (b), &(acc1), &(acc2), (shift))
 

@@ -87,12 +87,17 @@ def test_ti_branch_float_is_within_the_rounding_bound(ti_build):
 
 
 def test_ti_branch_compiles_strict(ti_build, tmp_path):
+    """gcc on the host, and clang for a 16-bit-int target (msp430) as on the C28x, where int is 16
+    bits and long 32: the TI branch's integer promotions and constants are checked at that width."""
+    import shutil
     import subprocess
     d = ti_build[0]
-    for src in sorted(d.glob("*.c")):
-        p = subprocess.run(["gcc", *STRICT, *TI_DEFS, f"-I{d}", str(src), "-o", str(tmp_path / (src.stem + ".o"))],
-                           capture_output=True, text=True)
-        assert p.returncode == 0, (src.name, p.stderr)
+    compilers = [["gcc"]] + ([["clang", "--target=msp430", "-ffreestanding"]] if shutil.which("clang") else [])
+    for cc in compilers:
+        for src in sorted(d.glob("*.c")):
+            p = subprocess.run([*cc, *STRICT, *TI_DEFS, f"-I{d}", str(src), "-o", str(tmp_path / (src.stem + ".o"))],
+                               capture_output=True, text=True)
+            assert p.returncode == 0, (cc[0], src.name, p.stderr)
 
 
 def test_ti_pragmas_sit_where_cl2000_needs_them(ti_build):
