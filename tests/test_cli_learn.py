@@ -227,3 +227,57 @@ def test_schema_1_models_still_load(tmp_path):
     X = np.random.default_rng(1).normal(0, 100, (50, 8))
     from annmpc.control.ann import model_from_json
     assert np.array_equal(back.logits(X), model_from_json(ANNModelV1).logits(X))
+
+
+
+RECTIFIER_TOML = """
+[[conditions]]
+name = "short"
+t_end = 0.2
+params = { Ts = "30u", L = "3.5m", C = "50u", Vdc = 500, Vref = 200, rotation = "paper" }
+load = { kind = "rectifier", R_nl = 60, C_nl = "300u" }
+
+[[conditions]]
+name = "long"
+t_end = 4.0
+params = { Ts = "30u", L = "3.5m", C = "50u", Vdc = 500, Vref = 200, rotation = "paper" }
+load = { kind = "rectifier", R_nl = 30, C_nl = "300u" }
+"""
+
+
+@pytest.mark.parametrize("to", ["group", "parent"])
+def test_ctrl_c_stops_a_dataset_and_its_workers_at_once(tmp_path, to):
+    """Ctrl-C while one pool worker simulates a long rectifier run and the other is idle: SIGINT
+    to the process group (a terminal) or to annmpc alone (timeout -s INT, kill): exit 130 at once,
+    not after the run (about 20 s of it is left), one line and no traceback (the workers leave the
+    signal to the parent, which terminates them), the previous output untouched."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+    conds = tmp_path / "rect.toml"
+    conds.write_text(RECTIFIER_TOML)
+    out = tmp_path / "d.npz"
+    out.write_bytes(b"previous")
+    exe = Path(sys.executable).with_name("annmpc")
+    p = subprocess.Popen([str(exe), "dataset", "--conditions", str(conds), "--out", str(out), "--workers", "2"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    time.sleep(3.0)                   # imports done, "short" done, "long" running
+    if p.poll() is not None:
+        pytest.skip("the dataset finished before the interrupt")
+    t0 = time.monotonic()
+    (os.killpg if to == "group" else os.kill)(p.pid, signal.SIGINT)
+    try:
+        _, err = p.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.communicate()
+        raise AssertionError("annmpc dataset still running 60 s after Ctrl-C")
+    waited = time.monotonic() - t0
+    err = err.decode()
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == "annmpc: interrupted", err
+    assert waited < 8.0, f"exit {waited:.1f} s after Ctrl-C: the workers' runs were waited for"
+    assert out.read_bytes() == b"previous" and sorted(f.name for f in tmp_path.iterdir()) == ["d.npz", "rect.toml"]

@@ -340,6 +340,10 @@ def _mp_context():
     return multiprocessing.get_context("fork" if "fork" in methods else "spawn")
 
 
+def _run_condition(job):
+    return run_sequential(*job)
+
+
 def _progress(total: int, enabled: bool, desc: str):
     if not enabled:
         return None, lambda n: None
@@ -390,16 +394,15 @@ def build_dataset(conditions, *, delay_features: bool = False, features=None, de
     runs = [None] * len(conds)
     try:
         if rect and workers > 1:
-            import concurrent.futures as cf
-            with cf.ProcessPoolExecutor(max_workers=min(workers, len(rect)), mp_context=_mp_context()) as pool:
-                futs = {pool.submit(run_sequential, conds[i], options): i for i in rect}
+            from ..workers import Workers
+            with Workers(min(workers, len(rect)), _mp_context()) as pool:
+                done = pool.map_unordered(_run_condition, [(conds[i], options) for i in rect])
                 # the batch runs here while the workers simulate the rectifiers
                 for i, r in zip(lin, run_linear_batch([conds[i] for i in lin], options, tick) if lin else []):
                     runs[i] = r
-                for f in cf.as_completed(futs):
-                    i = futs[f]
-                    runs[i] = f.result()
-                    tick(len(runs[i][1]))
+                for k, r in done:
+                    runs[rect[k]] = r
+                    tick(len(r[1]))
         else:
             for i, r in zip(lin, run_linear_batch([conds[i] for i in lin], options, tick) if lin else []):
                 runs[i] = r

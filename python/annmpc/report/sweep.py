@@ -1,4 +1,4 @@
-"""Sweep engine: run independent tasks through a ``concurrent.futures`` executor.
+"""Sweep engine: run independent tasks through a process pool (annmpc.workers).
 
 ``workers=1`` runs in-process (easiest to debug); ``workers=N`` uses a process pool; a Dask
 scheduler address runs the same tasks on a Dask distributed cluster (``pip install
@@ -7,11 +7,11 @@ every executor gives identical output for identical tasks.
 """
 from __future__ import annotations
 
-import concurrent.futures as cf
 import multiprocessing as mp
 from typing import Callable, Iterable
 
 from ..errors import ConfigError
+from ..workers import Workers
 
 NO_DASK = "--dask-scheduler needs dask.distributed: pip install 'annmpc[dask]'"
 SCHEDULER_TIMEOUT_S = 5.0        # check_scheduler's wait for the scheduler's answer
@@ -127,10 +127,9 @@ def run_tasks(fn: Callable, items: Iterable, *, workers: int = 2, scheduler: str
         results = [None] * len(items)
         # 'spawn' keeps workers independent of the parent's threads (torch, BLAS) and is what a
         # user's cluster would do anyway; the per-task work dwarfs the start-up.
-        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-            futs = {ex.submit(fn, it): i for i, it in enumerate(items)}
-            for f in cf.as_completed(futs):
-                results[futs[f]] = f.result()
+        with Workers(workers, mp.get_context("spawn")) as pool:
+            for i, r in pool.map_unordered(fn, items):
+                results[i] = r
                 if bar is not None:
                     bar.update(1)
         return results
