@@ -297,3 +297,185 @@ def test_python_dash_m_annmpc_is_the_console_script():
     bad = subprocess.run([sys.executable, "-m", "annmpc", "train", "--epochs", "0"], capture_output=True,
                          text=True, cwd=ROOT)
     _one_line_error(bad, "--epochs")
+
+
+# ------------------------------------------------------------------ found by a review of bad input (Dec 2026)
+def test_an_output_that_is_a_commands_input_is_refused_and_the_input_kept(tmp_path):
+    """dataset's summary beside --out, export's --onnx, budget's output files: writing one over
+    the file the command reads would destroy the input."""
+    conds = tmp_path / "c.json"
+    conds.write_text('{"conditions": []}')
+    p = run_cli("dataset", "--conditions", conds, "--out", tmp_path / "c.npz", check=False)
+    _one_line_error(p, "the summary", "is the file --conditions reads")
+    assert conds.read_text() == '{"conditions": []}'
+    model = tmp_path / "m.onnx"
+    model.write_bytes(b"x")
+    _one_line_error(run_cli("export", "--onnx", model, "--model", model, check=False), "is the file --model reads")
+    assert model.read_bytes() == b"x"
+    out = tmp_path / "b"
+    out.mkdir()
+    (out / "budget.json").write_text("{}")
+    p = run_cli("budget", "--out", out, "--measured", out / "budget.json", check=False)
+    _one_line_error(p, "budget.json is the file --measured reads")
+    assert (out / "budget.json").read_text() == "{}"
+
+
+@pytest.fixture(scope="module")
+def small_firmware(tmp_path_factory):
+    from gen_probe import porting_firmware
+    return porting_firmware(tmp_path_factory.mktemp("fw") / "gen", steps=16)
+
+
+@pytest.mark.parametrize("old, new, needles", [
+    ("clock_hz = 150_000_000", "clock_hz = 1e-300", ("clock_hz", "from 1000 to 1e+11")),
+    ("flash_fpu_speed_factor = 0.76", "flash_fpu_speed_factor = 1e-320", ("flash_fpu_speed_factor",)),
+    ("[ops.f32_mac]\ncycles = [1, 2]", "[ops.f32_mac]\ncycles = [1e300, 1e308]", ("[ops.f32_mac] cycles", "<= 1e+06")),
+    (None, None, ("not UTF-8",))])
+def test_budget_refuses_a_cost_model_whose_estimates_would_overflow_and_keeps_its_outputs(
+        small_firmware, tmp_path, old, new, needles):
+    """Such numbers passed the check (positive, finite) and overflowed to inf in the estimates:
+    budget.json was replaced, then the report crashed on it (a traceback, report.md stale)."""
+    from annmpc.report.budget import target_path
+    text = target_path("f28335").read_text(encoding="utf-8")
+    target = tmp_path / "t.toml"
+    if old is None:
+        target.write_bytes(b"\xff\xfe" + text.encode("utf-16-le"))
+    else:
+        assert old in text
+        target.write_text(text.replace(old, new, 1), encoding="utf-8")
+    out = tmp_path / "b"
+    out.mkdir()
+    for name in ("budget.json", "report.md"):
+        (out / name).write_text("previous")
+    p = run_cli("budget", "--firmware", small_firmware, "--target", target, "--out", out, check=False)
+    _one_line_error(p, str(target), *needles)
+    assert all((out / n).read_text() == "previous" for n in ("budget.json", "report.md"))
+
+
+def _measured_rows(firmware):
+    from annmpc.verify.cbuild import read_manifest
+    return [{"controller": c["name"], "target": "f28335", "unit": "cycles", "steps": 16, "mismatches": 0,
+             "per_step": {"min": 100, "mean": 150.0, "max": 200}} for c in read_manifest(firmware)["controllers"]]
+
+
+@pytest.mark.parametrize("change, needles", [
+    (lambda rows: rows[0]["per_step"].update(min=0, mean=0, max=0), ("per_step.max is 0 cycles",)),
+    (lambda rows: rows[0]["per_step"].update(mean=250.0), ("per_step.mean 250", "outside [min, max]")),
+    (lambda rows: rows.append(dict(rows[0])), ("again", "one row per controller and target"))])
+def test_budget_measured_rows_are_checked_for_what_a_measurement_can_be(small_firmware, tmp_path, change, needles):
+    import json
+    rows = _measured_rows(small_firmware)
+    change(rows)
+    f = tmp_path / "m.json"
+    f.write_text(json.dumps({"schema": "annmpc.selftest/1", "results": rows}))
+    p = run_cli("budget", "--firmware", small_firmware, "--measured", f, "--out", tmp_path / "b", check=False)
+    _one_line_error(p, *needles)
+    assert not (tmp_path / "b").exists()
+
+
+def test_budget_accepts_a_sane_measurement(small_firmware, tmp_path):
+    import json
+    f = tmp_path / "m.json"
+    f.write_text(json.dumps({"schema": "annmpc.selftest/1", "results": _measured_rows(small_firmware)}))
+    run_cli("budget", "--firmware", small_firmware, "--measured", f, "--out", tmp_path / "b")
+    assert {"budget.json", "report.md", "budget.png"} <= {q.name for q in (tmp_path / "b").iterdir()}
+
+
+@pytest.mark.parametrize("edit, needles", [
+    (lambda m: m.update(controllers="x"), ("'controllers'", "edited by hand?", "regenerate with")),
+    (lambda m: m["controllers"][0].update(debug=[]), ("controllers[0].debug",)),
+    (lambda m: m.update(files=[]), ("'files'",))])
+def test_a_manifest_of_another_shape_is_one_line_for_every_reader(small_firmware, tmp_path, edit, needles):
+    import json
+    import shutil
+    d = tmp_path / "fw"
+    shutil.copytree(small_firmware, d)
+    m = json.loads((d / "manifest.json").read_text())
+    edit(m)
+    (d / "manifest.json").write_text(json.dumps(m))
+    for cmd in (("selftest", "--firmware", d), ("sil", "--firmware", d, "--cases", "RL", "--t-end", "0.01"),
+                ("budget", "--firmware", d, "--out", tmp_path / "b")):
+        _one_line_error(run_cli(*cmd, check=False), *needles)
+
+
+def _model_file(tmp_path, edit):
+    import json
+    from gen_probe import random_model
+    path = tmp_path / "model.json"
+    random_model().save(path)
+    d = json.loads(path.read_text())
+    edit(d)
+    path.write_text(json.dumps(d))
+    return path
+
+
+def _hardware(d):
+    d.update(profile="hardware", computation_delay=True, expert={"kind": "fsmpc", "delay_comp": True},
+             plant={"Ts": 3e-5, "L": 2e-3, "C": 4e-5, "Vdc": 500.0, "f": 50.0, "Vref": 200.0})
+
+
+@pytest.mark.parametrize("edit, needles", [
+    (lambda d: d.update(features=8), ("features must be a list",)),
+    (lambda d: d["scaling"].update(y_min="abc"), ("scaling y_min",)),
+    (lambda d: d["scaling"].update(y_min=-1e300, y_max=1e300), ("scaling y_min", "+-1e+06")),
+    (lambda d: d.update(computation_delay="false"), ("computation_delay must be true or false",)),
+    (lambda d: (_hardware(d), d.update(plant="x")), ("plant must be an object",)),
+    (lambda d: (_hardware(d), d["plant"].pop("L")), ("plant L must be a positive number",)),
+    (lambda d: (_hardware(d), d["plant"].update(Vref="abc")), ("plant Vref",)),
+    (lambda d: (_hardware(d), d.update(expert="x")), ("expert must be an object",)),
+    (lambda d: (_hardware(d), d.update(expert={"delay_comp": "yes"})), ("delay_comp must be true or false",)),
+    (lambda d: (_hardware(d), d.update(plant=None)), ("a hardware network declares its plant",)),
+    (lambda d: (_hardware(d), d.update(expert={"delay_comp": False})), ("a hardware network declares",)),
+    (lambda d: d["scaling"].update(x_min=[-1.7e308] * 8, x_max=[1.7e308] * 8), ("overflows",))])
+def test_a_model_file_with_fields_of_another_type_is_one_line(tmp_path, edit, needles):
+    path = _model_file(tmp_path, edit)
+    for cmd in (("simulate", "--controller", "ann", "--model", path, "--t-end", "0.001"),
+                ("export", "--onnx", tmp_path / "m.onnx", "--model", path)):
+        _one_line_error(run_cli(*cmd, check=False), str(path), *needles)
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_firmware_reads_a_model_files_free_form_metadata_before_replacing_the_folder(tmp_path):
+    """Metadata annmpc did not write in its own shape (training: "x", rounds: "x") counts as
+    absent: it used to crash after the output folder had been replaced."""
+    path = _model_file(tmp_path, lambda d: d.update(training="x", hardware={"rounds": "x"}))
+    out = tmp_path / "fw"
+    p = run_cli("firmware", "--model", path, "--out", out, "--golden-steps", "10", check=False)
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
+    assert "test accuracy" not in p.stdout and (out / "manifest.json").is_file()
+
+
+def test_firmware_says_a_network_without_a_hidden_layer_cannot_be_generated(tmp_path):
+    def linear(d):
+        d["architecture"].update(layers=[7], activations=["linear"])
+        d["weights"]["layers"] = [d["weights"]["layers"][-1]]
+        d["weights"]["layers"][0]["W"] = [[0.1] * 8 for _ in range(7)]
+    path = _model_file(tmp_path, linear)
+    out = tmp_path / "fw"
+    _one_line_error(run_cli("firmware", "--model", path, "--out", out, check=False), "no hidden layer")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("key, value, needles", [("num_layers", [[2.0, 2.0]], ("num_layers", "one whole number")),
+                                                 ("num_layers", [[float("nan")]], ("num_layers",)),
+                                                 ("x1_xrows", [[8.5]], ("x1_xrows", "1 to 1024"))])
+def test_import_mat_counts_are_whole_numbers(tmp_path, key, value, needles):
+    import numpy as np
+    from matlab_writer import random_spec, write_mat
+    src = tmp_path / "net.mat"
+    write_mat(src, random_spec(), **{key: np.array(value)})
+    out = tmp_path / "model.json"
+    _one_line_error(run_cli("import", "--mat", src, "--out", out, check=False), *needles)
+    assert not out.exists()
+
+
+def test_reproduce_refuses_figures_of_cases_it_does_not_run(tmp_path):
+    p = run_cli("reproduce", "--figures", "S2", "--cases", "S1", "--out", tmp_path / "r", "--cache", tmp_path / "c",
+                check=False)
+    _one_line_error(p, "--figures S2", "not among the cases run")
+    assert not (tmp_path / "r").exists()
+
+
+def test_export_says_a_directory_is_a_directory(tmp_path):
+    _one_line_error(run_cli("export", "--onnx", tmp_path / "m.onnx", "--model", tmp_path, check=False),
+                    "is a directory", "model.json file")

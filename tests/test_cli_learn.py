@@ -111,8 +111,9 @@ def test_dataset_usage_errors(tmp_path, capsys, args, message):
     (("--optimizer", "sgd"), "invalid choice"),
     (("--epochs", "-3"), "epochs"),
     (("--batch-size", "64"), "--batch-size applies"),
-    (("--sigma", "0"), "argument --sigma: must be > 0"),
-    (("--optimizer", "adam", "--lr", "0"), "argument --lr: must be > 0"),
+    (("--sigma", "0"), "argument --sigma: must be finite and > 0"),
+    (("--optimizer", "adam", "--lr", "0"), "argument --lr: must be finite and > 0"),
+    (("--min-grad", "inf"), "argument --min-grad: must be finite and >= 0, got 'inf'"),
 ])
 def test_train_usage_errors(tmp_path, capsys, args, message):
     rc, _, err = _main(capsys, "train", "--dataset", tmp_path / "none.npz", *args)

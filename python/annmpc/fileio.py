@@ -89,14 +89,25 @@ def _inside_generated(path, name: str, *, include_self: bool) -> None:
                               "write it elsewhere")
 
 
-def check_out_file(path, flag: str = "", *, suffix: str | None = None) -> Path:
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:                 # one of them does not exist (yet): compare the paths
+        return os.path.abspath(a) == os.path.abspath(b)
+
+
+def check_out_file(path, flag: str = "", *, suffix: str | None = None, inputs=()) -> Path:
     """The path of a file to write, checked before the work that fills it starts: not a directory,
-    its folder exists or can be made, and (with ``suffix``) its name ends in ``suffix``. ``flag``
-    (``--out``) names the option in the one-line :class:`ConfigError`."""
+    not one of the command's ``inputs`` (``(flag, path)`` pairs, None paths skipped), its folder
+    exists or can be made, and (with ``suffix``) its name ends in ``suffix``. ``flag`` (``--out``)
+    names the option in the one-line :class:`ConfigError`."""
     p = Path(path)
     name = _name(path, flag)
     if p.is_dir():
         raise ConfigError(f"{name} is a directory")
+    for in_flag, in_path in inputs:
+        if in_path is not None and _same_file(p, Path(in_path)):
+            raise ConfigError(f"{name} is the file {in_flag} reads: writing it would destroy the input")
     if suffix is not None and p.suffix.lower() != suffix:
         raise ConfigError(f"{name}: the file name must end in {suffix}")
     if flag:                                    # a user's option (annmpc's own writers know where they write)

@@ -39,8 +39,9 @@ def cmd_budget(a) -> int:
     from ..report import measured as meas
     from ..report.budget_report import chart, check_mark, label, render_markdown
     out = check_out_dir(a.out, "--out")
+    inputs = [("--measured", a.measured), ("--target", a.target if Path(a.target).suffix else None)]
     for name in OUTPUT_FILES:
-        check_out_file(out / name)
+        check_out_file(out / name, inputs=inputs)
     budget.load_target(a.target)                 # a bad cost model fails before the work, naming the field
     if not (Path(a.firmware) / "manifest.json").is_file():
         raise UsageError(f"no manifest.json in {a.firmware}: run {regenerate_hint(a.firmware)} first, or pass --firmware DIR")
@@ -48,9 +49,10 @@ def cmd_budget(a) -> int:
     data = jsonable(budget.collect(a.firmware, target=a.target, measure=a.measure, m4=a.m4))
     if measured is not None:
         meas.merge_measured(data, measured, str(a.measured), data["manifest"]["firmware_sha256"])
-    write_json(out / "budget.json", data)
-    write_text(out / "report.md", render_markdown(data) + meas.measured_markdown(data))
+    report = render_markdown(data) + meas.measured_markdown(data)    # everything formatted before a file is replaced
     chart(data, out / "budget.png")
+    write_text(out / "report.md", report)
+    write_json(out / "budget.json", data)
     if a.json:
         print(json.dumps(data, indent=2))
         return 0

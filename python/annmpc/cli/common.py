@@ -106,7 +106,7 @@ def si_value(unit: str = "", lo: float | None = None, hi: float = math.inf, *, l
             if math.isfinite(hi):
                 accepted = f"in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
             else:
-                accepted = f"{'>' if lo_open else '>='} {lo:g}"
+                accepted = f"finite and {'>' if lo_open else '>='} {lo:g}"
             raise argparse.ArgumentTypeError(f"must be {accepted}{' ' + unit if unit else ''}, got {text!r}")
         return v
     parse.__name__ = f"number{' [' + unit + ']' if unit else ''}"

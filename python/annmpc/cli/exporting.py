@@ -11,9 +11,11 @@ def cmd_export(a) -> int:
     from ..codegen import onnx_export as ox
     from ..control.ann import load_model_file
     from ..fileio import check_out_file, write_bytes
-    check_out_file(a.onnx, "--onnx", suffix=".onnx")
+    check_out_file(a.onnx, "--onnx", suffix=".onnx", inputs=[("--model", a.model)])
     outputs = ox.resolve_outputs(comma_list(a.outputs))
     mpath = Path(a.model)
+    if mpath.is_dir():
+        raise UsageError(f"--model {mpath} is a directory: it takes a model.json file")
     if not mpath.is_file():
         raise UsageError(f"model {mpath} not found")
     ox.require_onnx()                              # the missing-package error before any work

@@ -37,6 +37,18 @@ def _hardware_spec(a, params):
                               max_fail=a.max_fail, epochs=a.epochs, targets=a.targets)
 
 
+def training_record(meta: dict) -> tuple:
+    """(DAgger rounds of a hardware network or None, its test accuracy or None) from a model file's
+    free-form metadata: whatever is not in the shape annmpc writes counts as absent."""
+    def get(d, key):
+        return d.get(key) if isinstance(d, dict) else None
+    rounds = get(get(meta, "hardware"), "rounds")
+    rounds = rounds if isinstance(rounds, list) and rounds and all(isinstance(r, dict) for r in rounds) else None
+    acc = get(rounds[-1] if rounds else get(get(meta, "training"), "metrics"), "test_accuracy")
+    ok = isinstance(acc, (int, float)) and not isinstance(acc, bool) and 0.0 <= acc <= 1.0
+    return rounds, (float(acc) if ok else None)
+
+
 def cmd_firmware(a) -> int:
     from ..codegen import porting
     from ..codegen.firmware import FirmwareOptions
@@ -80,6 +92,9 @@ def cmd_firmware(a) -> int:
     check_use(model, params, where=str(mpath))
     from ..codegen.ann_gen import check_float32
     check_float32(model, a.tanh, where=f"model {mpath}")     # the float C's constants, before any work
+    if len(model.layers) < 2:
+        raise ConfigError(f"model {mpath}: the network has no hidden layer (a linear classifier): the generated "
+                          "controllers need at least one")
     if a.profile == "hardware" and model.profile != "hardware":
         raise UsageError(f"{mpath} is {a_or_an(model.profile)} network, not a hardware one (drop --profile hardware)")
     mpc = mpc_options_from_args(a)
@@ -97,6 +112,7 @@ def cmd_firmware(a) -> int:
         # a hardware network's envelope is its plant's whole operating range (start-ups and load
         # steps included): 50 % headroom; measured at h3, q16 vs float 99.4 % instead of 98.9 %
         a.margin = HARDWARE_MARGIN if model.profile == "hardware" else PAPER_MARGIN
+    rounds, test_acc = training_record(model.meta)      # read before the output folder is replaced
     opts = FirmwareOptions(tanh=a.tanh, fixed_tanh=a.fixed_tanh, margin=a.margin, mpc=mpc, v_range=a.v_range,
                            i_range=a.i_range)
     try:
@@ -110,8 +126,6 @@ def cmd_firmware(a) -> int:
         print(f"warning: the golden tables ({words:,} words) do not fit one flash range of the F28335 example's linker "
               f"file ({room:,}): use --golden-steps {a.golden_steps * room // words} or fewer for a self-test on that "
               f"board", file=sys.stderr)
-    rounds = model.meta.get("hardware", {}).get("rounds")          # a hardware network's DAgger rounds
-    test_acc = (rounds[-1] if rounds else model.meta.get("training", {}).get("metrics", {})).get("test_accuracy")
     if a.json:
         print_json({"out": str(a.out), "model_file": str(mpath), "profile": model.profile, "network": model.shape_text,
                     "test_accuracy": test_acc, "expert": model.expert or {"kind": "fsmpc", **mpc.to_dict()},

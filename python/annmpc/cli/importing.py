@@ -11,7 +11,7 @@ def cmd_import(a) -> int:
     from ..control import matlab
     from ..control.genfunction import read_genfunction
     from ..fileio import check_out_file
-    check_out_file(a.out, "--out", suffix=".json")
+    check_out_file(a.out, "--out", suffix=".json", inputs=[("--matlab", a.matlab), ("--mat", a.mat)])
     src = Path(a.matlab or a.mat)
     if src.is_dir():
         raise UsageError(f"{src} is a directory: --{'matlab' if a.matlab else 'mat'} takes a "

@@ -15,8 +15,9 @@ def cmd_dataset(a) -> int:
     from ..fileio import check_out_file, write_json
     from ..learn import dataset as dsm
     from ..physics.conditions import load_conditions_file, training_conditions
-    out = check_out_file(a.out, "--out", suffix=".npz")
-    summary_path = check_out_file(out.with_suffix(".json"), "the summary")
+    inputs = [("--conditions", a.conditions)]
+    out = check_out_file(a.out, "--out", suffix=".npz", inputs=inputs)
+    summary_path = check_out_file(out.with_suffix(".json"), "the summary", inputs=inputs)
     if a.paper_dataset and a.conditions:
         raise UsageError("--paper-dataset and --conditions exclude each other")
     if a.paper_dataset and a.delay_comp:

@@ -12,6 +12,9 @@ from .common import DEFAULT_CACHE, UsageError, comma_list, int_in, print_json, s
 DEFAULT_OUT = Path("build") / "reproduce"
 
 
+DEFAULT_FIGURES = "S1,S20,S33,S49"          # drawn for those of them that are run
+
+
 def _add_engine_args(p) -> None:
     g = p.add_argument_group("sweep engine")
     g.add_argument("--workers", type=int_in(1, 64), default=2, help="worker processes (default 2; 1 = in-process)")
@@ -39,7 +42,11 @@ def cmd_reproduce(a) -> int:
         raise UsageError(f"unknown controller(s) {', '.join(bad)} (choose from {', '.join(ALL_CONTROLLERS)})")
     if "ann_paper" in controllers and not a.paper_dataset:
         raise UsageError("controller ann_paper needs --paper-dataset DIR")
-    waveforms = [c for c in (parse_case_list(a.figures) if a.figures else []) if c in cases]   # of the cases run
+    asked = parse_case_list(a.figures) if a.figures else []
+    if a.figures != DEFAULT_FIGURES and any(c not in cases for c in asked):     # the default: those run of it
+        raise UsageError(f"--figures {', '.join(c for c in asked if c not in cases)}: not among the cases run "
+                         "(add them to --cases)")
+    waveforms = [c for c in asked if c in cases]
     check_outputs(Path(a.out), cases, controllers, waveforms)
     from ..fileio import check_out_dir
     check_out_dir(a.cache, "--cache")
@@ -161,7 +168,7 @@ def register(sub) -> None:
     p.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS),
                    help=f"comma list from {', '.join(ALL_CONTROLLERS)} (default {','.join(DEFAULT_CONTROLLERS)})")
     p.add_argument("--paper-dataset", metavar="DIR", help="also train on the published data (controller ann_paper)")
-    p.add_argument("--figures", default="S1,S20,S33,S49", help="cases to draw waveforms of, among those run (default S1,S20,S33,S49)")
+    p.add_argument("--figures", default=DEFAULT_FIGURES, help="cases to draw waveforms of, among those run (default S1,S20,S33,S49)")
     p.add_argument("--t-end", type=si_value("s", 0.11, 10.0, lo_open=False), default=0.14,
                    help="simulated time per case [s], in [0.11, 10] (the THD window ends at 0.11 s; default 0.14)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")

@@ -25,6 +25,7 @@ Schema ``annmpc.model/2`` (arrays as nested JSON lists, row-major):
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -175,6 +176,10 @@ class ANNModel:
                 raise ConfigError(f"{where}: scaling {name} holds non-finite values")
         if np.any(self.x_max < self.x_min):
             raise ConfigError(f"{where}: scaling has x_max < x_min")
+        with np.errstate(over="ignore"):
+            span_ok = np.all(np.isfinite(self.x_max - self.x_min))
+        if not span_ok:
+            raise ConfigError(f"{where}: scaling x_max - x_min overflows (values near the float64 limit)")
         if not (np.isfinite(self.y_min) and np.isfinite(self.y_max) and self.y_max > self.y_min):
             raise ConfigError(f"{where}: scaling needs finite y_min < y_max")
         for k, layer in enumerate(self.layers, start=1):
@@ -196,6 +201,10 @@ class ANNModel:
             raise ConfigError(f"{where}: rotation {self.rotation!r} is not one of {ROTATIONS}")
         if self.profile not in PROFILES:
             raise ConfigError(f"{where}: profile {self.profile!r} is not one of {', '.join(PROFILES)}")
+        if self.profile == "hardware" and not (self.plant and self.computation_delay
+                                               and (self.expert or {}).get("delay_comp", True)):
+            raise ConfigError(f"{where}: a hardware network declares its plant and is trained for decisions applied "
+                              "one period late (computation_delay true, its expert delay-compensated)")
         self.features = feats
         return self
 
@@ -274,19 +283,60 @@ def model_from_json(d, where: str = "model") -> ANNModel:
             if W.ndim != 2 or W.shape[0] != n_out:
                 raise ConfigError(f"{lw_where}: W has shape {W.shape}, expected ({n_out}, *)")
             layers.append(Layer(W, b, act))
-    feats = tuple(d.get("features", ()))
+    raw_feats = d.get("features", [])
+    if not (isinstance(raw_feats, list) and all(isinstance(f, str) for f in raw_feats)):
+        raise ConfigError(f"{where}: features must be a list of input names, got {raw_feats!r}")
+    feats = tuple(raw_feats)
     n_in = arch.get("inputs")
     if not isinstance(n_in, int) or n_in != len(feats) or n_in != layers[0].W.shape[1]:
         raise ConfigError(f"{where}: architecture.inputs {n_in!r} must equal the number of features ({len(feats)}) "
                           f"and the first layer's columns ({layers[0].W.shape[1]})")
     x_min = _array(sc, "x_min", where)
     x_max = _array(sc, "x_max", where)
+    y = {}
+    for key, default in (("y_min", -1.0), ("y_max", 1.0)):
+        v = sc.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not abs(v) <= Y_LIMIT:
+            raise ConfigError(f"{where}: scaling {key} must be a number within +-{Y_LIMIT:g}, got {v!r}")
+        y[key] = float(v)
+    delay = d.get("computation_delay", False)
+    if not isinstance(delay, bool):
+        raise ConfigError(f"{where}: computation_delay must be true or false, got {delay!r}")
     meta = {k: v for k, v in d.items() if k not in _OWN_KEYS}
     m = ANNModel(layers, x_min, x_max, d.get("rotation"), feats, meta,
-                 profile=d.get("profile", "paper"), expert=d.get("expert"), plant=d.get("plant"),
-                 computation_delay=bool(d.get("computation_delay", False)),
-                 y_min=float(sc.get("y_min", -1.0)), y_max=float(sc.get("y_max", 1.0)))
+                 profile=d.get("profile", "paper"), expert=_expert(d.get("expert"), where),
+                 plant=_plant(d.get("plant"), where), computation_delay=delay, **y)
     return m.check(where)
+
+
+Y_LIMIT = 1e6                       # |y_min|, |y_max| of mapminmax (MATLAB's default: -1, 1)
+
+
+def _expert(e, where: str):
+    """A model file's expert: None or the options of the FS-MPC it imitates."""
+    if e is None:
+        return None
+    from .mpc import MPCOptions
+    if not isinstance(e, dict):
+        raise ConfigError(f"{where}: expert must be an object of FS-MPC options, got {e!r}")
+    try:                            # a bad option is a one-line error here, not where it is used
+        MPCOptions.from_dict(e)
+    except ConfigError as err:
+        raise ConfigError(f"{where}: expert: {err}") from None
+    return e
+
+
+def _plant(p, where: str):
+    """A model file's declared plant: None or Ts, L, C, Vdc, f (and Vref, its rated reference) > 0."""
+    if p is None:
+        return None
+    if not isinstance(p, dict):
+        raise ConfigError(f"{where}: plant must be an object (Ts, L, C, Vdc, f), got {p!r}")
+    for key in [k for k, _u in PLANT_KEYS] + (["Vref"] if "Vref" in p else []):
+        v = p.get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"{where}: plant {key} must be a positive number, got {v!r}")
+    return p
 
 
 def load_model_file(path) -> tuple:

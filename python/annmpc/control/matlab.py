@@ -323,6 +323,16 @@ def _mat_num(d: dict, key: str, where: str) -> np.ndarray:
     return v.astype(float).reshape(v.shape if v.ndim == 2 else (1, -1))
 
 
+def _mat_count(d: dict, key: str, where: str, lo: int, hi: int) -> int:
+    """A scalar whole number lo..hi (num_layers, x1_xrows)."""
+    v = _mat_num(d, key, where)
+    x = float(v.item()) if v.size == 1 else float("nan")
+    if not (v.size == 1 and x.is_integer() and lo <= x <= hi):
+        raise ConfigError(f"{where}: {key} must be one whole number from {lo} to {hi}, got "
+                          f"{np.array2string(v.ravel()[:4], separator=', ')}{' ...' if v.size > 4 else ''}")
+    return int(x)
+
+
 def read_mat(path) -> MatlabNet:
     """The documented plain variables (see README, "The .mat variable set") -> MatlabNet."""
     from scipy.io import loadmat
@@ -350,7 +360,7 @@ def read_mat(path) -> MatlabNet:
     if "annmpc_format" in d and _mat_char(d, "annmpc_format", where) != MAT_FORMAT:
         raise ConfigError(f"{where}: annmpc_format is {_mat_char(d, 'annmpc_format', where)!r}, expected {MAT_FORMAT!r}")
     ks = sorted(int(k[1:]) for k in d if re.fullmatch(r"b\d+", k))
-    L = int(_mat_num(d, "num_layers", where).item()) if "num_layers" in d else (max(ks) if ks else 0)
+    L = _mat_count(d, "num_layers", where, 1, 64) if "num_layers" in d else (max(ks) if ks else 0)
     expected = {"IW1_1"} | {f"LW{k}_{k - 1}" for k in range(2, L + 1)}
     for k in d:
         if re.fullmatch(r"(IW|LW)\d+_\d+", k) and k not in expected:
@@ -378,7 +388,7 @@ def read_mat(path) -> MatlabNet:
             steps.append((f, {fld: _mat_num(d, f"{io}_{fld}", where) for fld in fields if f"{io}_{fld}" in d}))
         return steps
 
-    n_raw = int(_mat_num(d, "x1_xrows", where).item()) if "x1_xrows" in d else None
+    n_raw = _mat_count(d, "x1_xrows", where, 1, 1024) if "x1_xrows" in d else None
     return MatlabNet(layers, chain("x1", {"removeconstantrows": "keep", "mapminmax": "xoffset"}),
                      chain("y1", {"removeconstantrows": "keep", "mapminmax": "xoffset"}), n_raw,
                      file_info(path.name, data, "matlab-mat"))

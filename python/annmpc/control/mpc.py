@@ -55,6 +55,10 @@ class MPCOptions:
     lambda_u: float = 0.0     # switching effort [V^2 per leg that switches]
 
     def __post_init__(self) -> None:
+        for name in ("delay_comp", "measured_io"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ConfigError(f"MPC {name} must be true or false, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, bool(getattr(self, name)))
         h = self.horizon
         if isinstance(h, bool) or not isinstance(h, numbers.Integral) or int(h) not in HORIZONS:
             raise ConfigError(f"MPC horizon must be 1, 2 or 3, got {h!r}")

@@ -70,6 +70,8 @@ def load_target(name: str = DEFAULT_TARGET) -> dict:
         raise ConfigError(f"cannot read cost model {path}: {e.strerror or e}") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: {e}") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {e.start}): a cost model is a TOML file") from None
     check_target(t, path)
     t["_path"] = str(path)
     return t
@@ -83,6 +85,13 @@ REQUIRED_OPS = ("f32_mac", "f32_mul", "f32_add", "f32_cmp", "f32_minmax", "f32_a
                 "i32_add", "i32_cmp", "i32_min", "i32_sat", "i32_shift", "i32_load", "i32_store", "i32_mov",
                 "ptr_load", "rpt_setup", "table_lookup", "branch_taken", "branch_not_taken", "loop_iter",
                 "call_return", "isr_entry_exit")
+
+
+# What a cost model's numbers may be: wide enough for any MCU, narrow enough that no estimate overflows
+CLOCK_HZ = (1e3, 1e11)
+OP_CYCLES_MAX = 1e6
+MEMORY_RANGES = {"flash_wait_states": (0.0, 1e3), "flash_fpu_speed_factor": (1e-3, 10.0),
+                 "flash_iqmath_speed_factor": (1e-3, 10.0)}
 
 
 def _number(v) -> bool:
@@ -103,8 +112,8 @@ def check_target(t: dict, path) -> None:
     if "clock_hz" not in t["target"]:
         raise ConfigError(f"{path}: [target] has no clock_hz")
     clock = t["target"]["clock_hz"]
-    if not (_number(clock) and clock > 0):
-        raise bad("[target] clock_hz", "a positive finite number of Hz", clock)
+    if not (_number(clock) and CLOCK_HZ[0] <= clock <= CLOCK_HZ[1]):
+        raise bad("[target] clock_hz", f"a number of Hz from {CLOCK_HZ[0]:g} to {CLOCK_HZ[1]:g}", clock)
     missing = [op for op in REQUIRED_OPS if op not in t["ops"]]
     if missing:
         raise ConfigError(f"{path}: missing [ops.{missing[0]}]" + (f" and {len(missing) - 1} more operation(s) the "
@@ -113,16 +122,17 @@ def check_target(t: dict, path) -> None:
         c = entry.get("cycles") if isinstance(entry, dict) else None
         if c is None:
             raise ConfigError(f"{path}: [ops.{op}] has no cycles = [best, worst]")
-        if not (isinstance(c, list) and len(c) == 2 and all(_number(x) and x >= 0 for x in c) and c[0] <= c[1]):
-            raise bad(f"[ops.{op}] cycles", "[best, worst] with 0 <= best <= worst (finite numbers)", c)
+        if not (isinstance(c, list) and len(c) == 2 and all(_number(x) and 0 <= x <= OP_CYCLES_MAX for x in c)
+                and c[0] <= c[1]):
+            raise bad(f"[ops.{op}] cycles", f"[best, worst] with 0 <= best <= worst <= {OP_CYCLES_MAX:g}", c)
     mem = t["memory"]
-    for k, lo in (("flash_wait_states", "a finite number >= 0"), ("flash_fpu_speed_factor", "a finite number > 0"),
-                  ("flash_iqmath_speed_factor", "a finite number > 0")):
+    for k, (lo, hi) in MEMORY_RANGES.items():
         if k not in mem:
             raise ConfigError(f"{path}: [memory] has no {k}")
         v = mem[k]
-        if not (_number(v) and (v >= 0 if k == "flash_wait_states" else v > 0)):
-            raise bad(f"[memory] {k}", lo, v)
+        if not (_number(v) and (lo <= v if k == "flash_wait_states" else lo < v) and v <= hi):
+            raise bad(f"[memory] {k}", f"a number {'from' if k == 'flash_wait_states' else 'above'} {lo:g} "
+                      f"to {hi:g}", v)
     cal = t.get("calibration", {})
     if not isinstance(cal, dict):
         raise ConfigError(f"{path}: calibration must be a table of [calibration.<kernel>] tables")

@@ -64,6 +64,17 @@ def load_measured(path) -> dict:
             raise ConfigError(f"{where}: per_step.mean must be a non-negative number or null")
         if r["steps"] and not s["min"] <= s["max"]:
             raise ConfigError(f"{where}: per_step.min > per_step.max")
+        if r["steps"] and m is not None and not s["min"] <= m <= s["max"]:
+            raise ConfigError(f"{where}: per_step.mean {m:g} lies outside [min, max] = [{s['min']}, {s['max']}]")
+        if r["steps"] and r["unit"] == "cycles" and s["max"] == 0:
+            raise ConfigError(f"{where}: per_step.max is 0 cycles, which no step takes (is the cycle hook counting?)")
+    seen = {}
+    for i, r in enumerate(rows):
+        key = (r["controller"], r["target"].lower())
+        if key in seen:
+            raise ConfigError(f"--measured: {p} results[{i}] measures {r['controller']} on {r['target']} again "
+                              f"(results[{seen[key]}]): keep one row per controller and target")
+        seen[key] = i
     return d
 
 

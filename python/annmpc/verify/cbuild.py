@@ -49,13 +49,50 @@ def read_manifest(directory) -> dict:
     except json.JSONDecodeError as e:
         raise ConfigError(f"{path} is not valid JSON (line {e.lineno}, column {e.colno}: {e.msg}): "
                           f"regenerate with {regenerate_hint(d)}") from None
-    if m.get("schema") != MANIFEST_SCHEMA:
-        raise ConfigError(f"{path}: unknown manifest schema {m.get('schema')!r}")
-    for name, digest in m.get("files", {}).items():
+    if not isinstance(m, dict) or m.get("schema") != MANIFEST_SCHEMA:
+        raise ConfigError(f"{path}: unknown manifest schema {m.get('schema') if isinstance(m, dict) else m!r}")
+    _check_manifest_shape(m, f"{path}", f"regenerate with {regenerate_hint(d)}")
+    for name, digest in m["files"].items():
         f = d / name
         if not f.is_file() or hashlib.sha256(f.read_bytes()).hexdigest() != digest:
             raise ConfigError(f"{f} is missing or does not match manifest.json: regenerate with {regenerate_hint(d)}")
     return m
+
+
+# What the readers of a manifest index, with the types annmpc writes (a hand-edited manifest with
+# another shape is a one-line error here, not a traceback in whichever reader trips on it)
+_MANIFEST_FIELDS = {"files": dict, "controllers": list, "plant": dict, "mpc_options": dict}
+_CONTROLLER_FIELDS = {"name": str, "kind": str, "arithmetic": str, "title": str, "header": str, "sources": list,
+                      "state_type": str, "init": str, "step": str, "input_type": str, "inputs": list,
+                      "input_range": list, "debug": dict, "ops": dict, "context": dict}
+
+
+def _check_manifest_shape(m: dict, where: str, fix: str) -> None:
+    def bad(what: str):
+        return ConfigError(f"{where}: {what} is not what annmpc writes (edited by hand?): {fix}")
+
+    for k, t in _MANIFEST_FIELDS.items():
+        if not isinstance(m.get(k), t):
+            raise bad(f"{k!r}")
+    if not isinstance(m.get("firmware_sha256", ""), str):   # absent from a SIL's regenerated MPC
+        raise bad("'firmware_sha256'")
+    if not all(isinstance(k, str) and isinstance(v, str) for k, v in m["files"].items()):
+        raise bad("'files'")
+    if not m["controllers"]:
+        raise bad("an empty 'controllers'")
+    for i, c in enumerate(m["controllers"]):
+        if not isinstance(c, dict):
+            raise bad(f"controllers[{i}]")
+        for k, t in _CONTROLLER_FIELDS.items():
+            if not isinstance(c.get(k), t):
+                raise bad(f"controllers[{i}].{k}")
+        if c["kind"] not in ("ann", "fsmpc") or c["arithmetic"] not in ("float32", "fixed"):
+            raise bad(f"controllers[{i}] kind / arithmetic")
+        dbg = c["debug"]
+        if not (isinstance(dbg.get("field"), str) and isinstance(dbg.get("length"), int) and dbg["length"] > 0
+                and all(isinstance(s, str) for s in c["sources"])
+                and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in c["input_range"])):
+            raise bad(f"controllers[{i}] debug / sources / input_range")
 
 
 def _cdef(m: dict) -> str:
