@@ -1,6 +1,7 @@
 """Budget: generator op counts == measured counts, cost model application, calibration, report."""
 import itertools
 import json
+import math
 import re
 import shutil
 import subprocess
@@ -142,17 +143,25 @@ def test_op_counts_follow_the_search_tree():
 
 def test_cost_model_application():
     t = budget.load_target()
+    raw = _target_file()                                  # the numbers from the TOML itself
+    (mb, mw), (cb, cw) = raw["ops"]["f32_mac"]["cycles"], raw["ops"]["call_return"]["cycles"]
+    best, worst = 10 * mb + cb, 10 * mw + cw
     c = budget.apply_cost({"f32_mac": 10, "call_return": 1}, t)
-    assert (c["best"], c["worst"]) == (10 * 1 + 8, 10 * 2 + 8) and c["mean"] == (c["best"] + c["worst"]) / 2
+    assert (c["best"], c["worst"]) == (best, worst) and c["mean"] == (c["best"] + c["worst"]) / 2
     e = budget.estimate({"f32_mac": 10, "call_return": 1}, "float32", 4, t)
-    ib, iw = t["ops"]["isr_entry_exit"]["cycles"]
-    assert e["ram"]["worst"] == 28 + iw and e["ram"]["best"] == 18 + ib
-    ws = t["memory"]["flash_wait_states"]
-    assert e["flash"]["worst"] == pytest.approx((28 + iw) / t["memory"]["flash_fpu_speed_factor"] + 4 * ws)
-    assert e["us"]["ram"]["worst"] == pytest.approx((28 + iw) / 150.0)
+    ib, iw = raw["ops"]["isr_entry_exit"]["cycles"]
+    assert e["ram"]["worst"] == worst + iw and e["ram"]["best"] == best + ib
+    ws, factor = raw["memory"]["flash_wait_states"], raw["memory"]["flash_fpu_speed_factor"]
+    assert e["flash"]["worst"] == pytest.approx((worst + iw) / factor + 4 * ws)
+    assert e["flash"]["best"] == pytest.approx((best + ib) / factor + 4 * ws)
+    mhz = raw["target"]["clock_hz"] / 1e6
+    assert e["us"]["ram"]["worst"] == pytest.approx((worst + iw) / mhz)
     assert [p["Ts_us"] for p in e["periods"]] == [25, 30, 33, 35, 40]
-    assert e["periods"][0]["ram"]["percent_worst"] == pytest.approx(100 * (28 + iw) / 150.0 / 25)
-    assert e["goal"]["limit_cycles"] == 1125 and e["goal"]["meets"]
+    assert e["periods"][0]["ram"]["percent_worst"] == pytest.approx(100 * (worst + iw) / mhz / 25)
+    assert e["periods"][0]["ram"]["headroom_us_worst"] == pytest.approx(25 - (worst + iw) / mhz)
+    limit = math.floor(budget.GOAL_FRACTION * budget.GOAL_PERIOD_US * mhz + 1e-6)
+    assert budget.GOAL_FRACTION == 0.30 and budget.GOAL_PERIOD_US == 25.0      # issue 6's goal
+    assert e["goal"]["limit_cycles"] == limit and e["goal"]["meets"] == (worst + iw <= limit)
     # whole cycles: 0.2 x 25 us x 150 MHz is 749.99... in floating point, and a step of exactly
     # 750 worst-case cycles meets the 16-bit goal printed as 750
     assert budget.goal_cycles(budget.GOAL_FRACTION_Q16_ANN, 150e6) == 750
@@ -161,6 +170,52 @@ def test_cost_model_application():
     assert e16["ram"]["worst"] == 750 and e16["goal"]["limit_cycles"] == 750 and e16["goal"]["meets"]
     with pytest.raises(Exception):
         budget.apply_cost({"no_such_op": 1}, t)
+
+
+def _target_file():
+    """The shipped cost model read straight from the repository (not through budget.load_target)."""
+    import tomllib
+    from conftest import ROOT
+    path = ROOT / "codegen" / "targets" / f"{budget.DEFAULT_TARGET}.toml"
+    assert budget.target_path() == path
+    with open(path, "rb") as fh:
+        return tomllib.load(fh)
+
+
+@pytest.mark.parametrize("arithmetic, speed_key, rom_reads", [("float32", "flash_fpu_speed_factor", 4),
+                                                              ("fixed", "flash_iqmath_speed_factor", 37),
+                                                              ("float32", "flash_fpu_speed_factor", 0)])
+def test_estimate_follows_the_documented_formulas_on_the_target_file(arithmetic, speed_key, rom_reads):
+    """From the TOML's own numbers and budget.py's documented model: RAM = sum count x cycles +
+    ISR entry/exit, per column; flash = RAM cycles / the speed factor of the arithmetic (FPU or
+    IQmath) + flash_wait_states per const-table read, for best and worst alike; mean = (best +
+    worst)/2; us = cycles / clock; per period Ts: percent = 100 us / Ts and headroom = Ts - the
+    worst case; the goal 30 % of 25 us in whole cycles."""
+    raw = _target_file()
+    ops = {"f32_mac": 10, "call_return": 1, "i32_load": 3}
+    cyc = {op: raw["ops"][op]["cycles"] for op in ops}
+    ib, iw = raw["ops"]["isr_entry_exit"]["cycles"]
+    ram = {"best": sum(n * cyc[op][0] for op, n in ops.items()) + ib,
+           "worst": sum(n * cyc[op][1] for op, n in ops.items()) + iw}
+    mem, clock = raw["memory"], raw["target"]["clock_hz"]
+    flash = {k: ram[k] / mem[speed_key] + rom_reads * mem["flash_wait_states"] for k in ("best", "worst")}
+    for d in (ram, flash):
+        d["mean"] = (d["best"] + d["worst"]) / 2
+    e = budget.estimate(ops, arithmetic, rom_reads, budget.load_target())
+    for k in budget.BASES:
+        assert e["ram"][k] == pytest.approx(ram[k], rel=1e-12), k
+        assert e["flash"][k] == pytest.approx(flash[k], rel=1e-12), k
+        for where, d in (("ram", ram), ("flash", flash)):
+            assert e["us"][where][k] == pytest.approx(d[k] / clock * 1e6, rel=1e-12), (where, k)
+    assert [p["Ts_us"] for p in e["periods"]] == [25.0, 30.0, 33.0, 35.0, 40.0]
+    for p in e["periods"]:
+        for where, d in (("ram", ram), ("flash", flash)):
+            assert p[where]["headroom_us_worst"] == pytest.approx(p["Ts_us"] - d["worst"] / clock * 1e6, rel=1e-12)
+            for k in budget.BASES:
+                assert p[where][f"percent_{k}"] == pytest.approx(100 * d[k] / clock * 1e6 / p["Ts_us"], rel=1e-12)
+    limit = math.floor(0.30 * 25e-6 * clock + 1e-6)
+    assert e["goal"]["limit_cycles"] == limit
+    assert e["goal"]["meets"] == (ram["worst"] <= limit) and e["goal"]["meets_flash"] == (flash["worst"] <= limit)
 
 
 def test_calibration_within_20_percent_for_every_claimed_kernel():

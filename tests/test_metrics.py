@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 
 from annmpc.physics.metrics import fundamental, fundamental_peak, settling_time_s, td_percent, thd_percent
+from annmpc.physics.simulate import switching_frequency_hz
+from annmpc.physics.vectors import SWITCH_STATES
 
 F1 = 50.0
 DT = 1e-6  # Ts/10 with Ts = 10 us
@@ -348,3 +350,47 @@ def test_settling_nan_or_negative_error_raises():
     e[50] = -1.0
     with pytest.raises(ValueError, match="non-negative"):
         settling_time_s(t, e, VREF)
+
+
+# --------------------------------------------------------------------------- #
+# switching frequency (physics.simulate.switching_frequency_hz)
+# --------------------------------------------------------------------------- #
+# Its definition: leg transitions per leg, per second, over 2 (one on-off cycle of a device per
+# switching period). A leg toggled at every sample is a square wave of period 2 Ts: 1/(2 Ts).
+# Each sequence below has 2r+1 (or 6r+1) samples, i.e. 2r (6r) transitions, over exactly 2r Ts
+# (6r Ts), so the expected frequencies hold with no end effect.
+TS_SW = 50e-6
+
+
+def _vec(bits):
+    return SWITCH_STATES.index(tuple(bits))
+
+
+@pytest.mark.parametrize("a, b, f_expected", [
+    ((1, 0, 0), (1, 1, 1), 2 / 3 / (2 * TS_SW)),   # 100 <-> 111: legs b, c square waves, a idle
+    ((1, 1, 1), (1, 1, 0), 1 / 3 / (2 * TS_SW)),   # 111 <-> 110: leg c only
+    ((1, 0, 0), (0, 1, 1), 1 / (2 * TS_SW)),       # 100 <-> 011: all three legs
+    ((1, 0, 1), (1, 0, 1), 0.0),                   # never switches
+], ids=["100-111", "111-110", "100-011", "101-101"])
+def test_switching_frequency_of_alternating_vectors(a, b, f_expected):
+    r = 500
+    seq = np.array([_vec(a), _vec(b)] * r + [_vec(a)])
+    assert switching_frequency_hz(seq, 2 * r * TS_SW) == pytest.approx(f_expected, rel=1e-12, abs=1e-9)
+
+
+def test_switching_frequency_of_six_step():
+    """100 110 010 011 001 101 (one leg per step, one sample per vector): every device is on for
+    3 Ts and off for 3 Ts, a square wave of period 6 Ts."""
+    r = 200
+    seq = np.array([0, 1, 2, 3, 4, 5] * r + [0])
+    assert [SWITCH_STATES[k] for k in range(6)] == [(1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 1, 1), (0, 0, 1), (1, 0, 1)]
+    assert switching_frequency_hz(seq, 6 * r * TS_SW) == pytest.approx(1 / (6 * TS_SW), rel=1e-12)
+
+
+def test_switching_frequency_counts_each_leg_transition_once():
+    """Three transitions over 1 s: 111 -> 100 (2 legs), 100 -> 011 (3 legs), 011 -> 011 (none),
+    011 -> 111 (1 leg): 6 leg transitions / 3 legs / 2 = 1 Hz; no duration gives nan."""
+    seq = np.array([_vec((1, 1, 1)), _vec((1, 0, 0)), _vec((0, 1, 1)), _vec((0, 1, 1)), _vec((1, 1, 1))])
+    assert switching_frequency_hz(seq, 1.0) == pytest.approx(1.0, rel=1e-12)
+    assert switching_frequency_hz(seq, 0.5) == pytest.approx(2.0, rel=1e-12)
+    assert math.isnan(switching_frequency_hz(seq, 0.0))

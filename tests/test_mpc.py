@@ -1,3 +1,4 @@
+import dataclasses
 import itertools
 
 import numpy as np
@@ -7,8 +8,10 @@ from annmpc.control.mpc import FSMPC, MPCModel, MPCOptions, costs, decide, io_es
 from annmpc.errors import ConfigError
 from annmpc.learn.paperdata import load_sample
 from annmpc.physics.conditions import TRAINING, get_condition
+from annmpc.physics.loads import OpenCircuit
 from annmpc.physics.params import SystemParams
-from annmpc.physics.simulate import run, switching_frequency_hz
+from annmpc.physics.plant import LinearPlant
+from annmpc.physics.simulate import reference, run, switching_frequency_hz
 from annmpc.physics.vectors import SWITCH_COUNTS, SWITCH_STATES, voltage_vectors
 
 
@@ -33,6 +36,100 @@ def test_model_constants_match_closed_form():
     assert m.a21 == pytest.approx(s / (w0 * p.C), rel=1e-12)
     assert m.b2 == pytest.approx(1 - c, rel=1e-9)       # vc response to a unit vi step
     assert m.d2 == pytest.approx(-s / (w0 * p.C), rel=1e-9)
+    # the if row of the input matrix: integral_0^Ts e^(A t) dt B, A = [[0, -1/L], [1/C, 0]], B = [1/L, 0]
+    # (vi) and [0, -1/C] (io): b1 = sin(w0 Ts) / (w0 L), d1 = 1 - cos(w0 Ts) (a load current drains the
+    # capacitor, so the inductor current rises)
+    assert m.b1 == pytest.approx(s / (w0 * p.L), rel=1e-9)
+    assert m.d1 == pytest.approx(1 - c, rel=1e-9)
+    assert m.d1 > 0 and m.b1 > 0 and m.c_over_ts == pytest.approx(p.C / p.Ts, rel=1e-15)
+
+
+def _lc_matrices(L, C, R_f):
+    """The continuous LC filter x' = A x + B vi + D io, x = [if, vc] (written out here, not taken
+    from the code under test)."""
+    return (np.array([[-R_f / L, -1.0 / L], [1.0 / C, 0.0]]), np.array([1.0 / L, 0.0]), np.array([0.0, -1.0 / C]))
+
+
+@pytest.mark.parametrize("kw,model_kw", [(dict(), dict()), (dict(R_f=0.4, Ts=25e-6, L=3e-3, C=60e-6), dict()),
+                                         (dict(R_f=0.1), dict(L=2.4e-3, C=33e-6))], ids=["paper", "damped", "mismatch"])
+def test_model_constants_are_the_exact_zoh_of_the_lc_filter(kw, model_kw):
+    """Every constant of MPCModel against scipy.linalg.expm of the augmented matrix
+    [[A, B, D], [0, 0, 0]] Ts = [[Ad, Bd, Dd], [0, I]] (with the filter values the controller
+    believes in when they are overridden), and the reference rotation exp(+-j w Ts)."""
+    from scipy.linalg import expm
+    p = SystemParams(**kw)
+    m = MPCModel.from_params(p, **model_kw)
+    L, C = model_kw.get("L", p.L), model_kw.get("C", p.C)
+    A, B, D = _lc_matrices(L, C, p.R_f)
+    M = np.zeros((4, 4))
+    M[:2, :2], M[:2, 2], M[:2, 3] = A, B, D
+    E = expm(M * p.Ts)
+    want = dict(a11=E[0, 0], a12=E[0, 1], a21=E[1, 0], a22=E[1, 1], b1=E[0, 2], b2=E[1, 2], d1=E[0, 3], d2=E[1, 3])
+    for k, v in want.items():
+        assert getattr(m, k) == pytest.approx(v, rel=1e-12, abs=1e-300), k
+    assert m.c_over_ts == pytest.approx(C / p.Ts, rel=1e-15)
+    # vref(k+1) = rot vref(k): the paper's reference Vref (sin wt + j cos wt) turns clockwise
+    w = 2 * np.pi * p.f * p.Ts
+    for rotation, sense in (("positive", 1), ("paper", -1)):
+        mr = MPCModel.from_params(dataclasses.replace(p, rotation=rotation), **model_kw)
+        assert mr.rot == pytest.approx(np.exp(1j * sense * w), rel=1e-13, abs=1e-15), rotation
+
+
+def _lc_ode_step(p, i_f, v_c, vi, io):
+    """(if, vc) one Ts later under constant vi and io, integrated numerically (alpha and beta
+    decouple: the matrices are real): an independent check of the discretisation."""
+    from scipy.integrate import solve_ivp
+    A, B, D = _lc_matrices(p.L, p.C, p.R_f)
+    out = []
+    for part in (np.real, np.imag):
+        u = B * part(vi) + D * part(io)
+        sol = solve_ivp(lambda _t, x: A @ x + u, (0.0, p.Ts), [part(i_f), part(v_c)], method="DOP853",
+                        rtol=1e-12, atol=1e-12)
+        out.append(sol.y[:, -1])
+    return complex(out[0][0], out[1][0]), complex(out[0][1], out[1][1])
+
+
+def test_model_one_step_prediction_equals_the_plant():
+    """MPCModel.predict against (a) the unloaded plant of physics.plant (io = 0; the plant's own ZOH)
+    and (b) a numerical integration of the filter with a constant load current, which exercises
+    d1 and d2; for every vector, from a state with current and voltage in both axes."""
+    p = SystemParams(R_f=0.2)
+    m = MPCModel.from_params(p)
+    V = voltage_vectors(p.Vdc)
+    i_f, v_c, io = 12.0 - 7.0j, -140.0 + 210.0j, 9.0 + 15.0j
+    plant = LinearPlant(p, OpenCircuit(), n_sub=1)
+    for vi in V:
+        plant.set_filter_state(i_f, v_c)
+        want_if, want_vc, _ = (a[-1] for a in plant.advance(vi))
+        got_if, got_vc = m.predict(i_f, v_c, vi, 0j)
+        assert abs(got_if - want_if) < 1e-9 * abs(want_if) and abs(got_vc - want_vc) < 1e-9 * abs(want_vc)
+        want_if, want_vc = _lc_ode_step(p, i_f, v_c, vi, io)
+        got_if, got_vc = m.predict(i_f, v_c, vi, io)
+        assert abs(got_if - want_if) < 1e-8 and abs(got_vc - want_vc) < 1e-8, (vi, got_if - want_if, got_vc - want_vc)
+        assert m.predict_vc(i_f, v_c, vi, io) == got_vc
+
+
+@pytest.mark.parametrize("rotation", ["positive", "paper"])
+@pytest.mark.parametrize("delay_comp", [False, True], ids=["no-delay", "delay-comp"])
+def test_horizon_two_costs_follow_the_filter_two_periods_ahead(delay_comp, rotation):
+    """Horizon 2 (and the delay compensation's x(k+1)) chain predictions, so the if row of the model
+    (a11, a12, b1, d1) enters the costs: every cost against the filter integrated numerically
+    through the sequence with the load current held."""
+    p = SystemParams(rotation=rotation)
+    m = MPCModel.from_params(p)
+    V = voltage_vectors(p.Vdc)
+    i_f, v_c, io, vref, applied = 8.0 + 3.0j, 120.0 - 160.0j, 6.0 - 11.0j, 150.0 + 140.0j, 2
+    J = costs(m, MPCOptions(horizon=2, delay_comp=delay_comp), i_f, v_c, io, vref, applied)
+    turn = complex(reference(p, p.Ts) / reference(p, 0.0))      # the plant's reference over one period
+    x, tg = (i_f, v_c), vref
+    if delay_comp:
+        x, tg = _lc_ode_step(p, i_f, v_c, V[applied], io), vref * turn ** 2
+    for l1 in range(7):
+        x1 = _lc_ode_step(p, *x, V[l1], io)
+        for l2 in range(7):
+            x2 = _lc_ode_step(p, *x1, V[l2], io)
+            want = abs(tg - x1[1]) ** 2 + abs(tg * turn - x2[1]) ** 2
+            assert J[l1, l2] == pytest.approx(want, rel=1e-8, abs=1e-4), (l1, l2)
 
 
 def test_stateful_controller_equals_batch_relabelling():
@@ -123,15 +220,83 @@ def test_costs_equal_brute_force_over_every_sequence(horizon, delay_comp, lambda
     assert len(firsts) > 1
 
 
-def test_first_minimum_wins_in_sequence_order():
-    """Exact ties between sequences: the lowest index l1*49 + l2*7 + l3 wins, in Python as in C."""
+# A vector table that repeats entries: index j holds inverter vector DUP[j], so every sequence ties
+# exactly (the same operations on the same values) with every sequence of the same vectors; the
+# first index holding each vector is FIRST_OF[that vector].
+DUP = (3, 1, 5, 1, 5, 3, 1)
+DISTINCT = (3, 1, 5)
+FIRST_OF = {v: DUP.index(v) for v in DISTINCT}          # 3 -> 0, 1 -> 1, 5 -> 2
+
+
+def _repeated_vector_case(horizon, delay_comp, seed):
+    """(duplicated-vector model, options, random states, the expected decision of each): the best
+    sequence of distinct vectors by brute force (from the definition), then the first index
+    holding its first vector, which is the first sequence of the tie in l1*49 + l2*7 + l3."""
     p = SystemParams()
     m = MPCModel.from_params(p)
-    for h in (1, 2, 3):
-        J = costs(m, MPCOptions(horizon=h), 0j, 0j, 0j, 0j)
-        flat = J.ravel()
-        ties = np.flatnonzero(flat == flat.min())
-        assert decide(m, MPCOptions(horizon=h), 0j, 0j, 0j, 0j) == ties[0] // 7 ** (h - 1)
+    V = voltage_vectors(p.Vdc)
+    md = dataclasses.replace(m, vectors=tuple(complex(V[j]) for j in DUP))
+    opts = MPCOptions(horizon=horizon, delay_comp=delay_comp)
+    rng = np.random.default_rng(seed)
+    states, expected = [], []
+    while len(states) < 16:
+        i_f, v_c, io = (complex(*rng.normal(0, s, 2)) for s in (10, 150, 5))
+        vref, applied = 200 * np.exp(1j * rng.uniform(0, 2 * np.pi)), int(rng.integers(7))
+        x, target = (i_f, v_c), vref
+        if delay_comp:
+            x, target = m.predict(i_f, v_c, V[DUP[applied]], io), vref * m.rot ** 2
+        J = {}
+        for seq in itertools.product(DISTINCT, repeat=horizon):
+            (xi, xv), t, total = x, target, 0.0
+            for n, v in enumerate(seq):
+                t = t * m.rot if n else t
+                xi, xv = m.predict(xi, xv, V[v], io)
+                total += abs(t - xv) ** 2
+            J[seq] = total
+        best, second = sorted(J.values())[:2]
+        if second - best < 1e-6 * best:                  # keep clear winners: rounding cannot matter
+            continue
+        win = min(J, key=J.get)
+        states.append((i_f, v_c, io, vref, applied))
+        expected.append(FIRST_OF[win[0]])
+    assert len(set(expected)) == 3                        # every repeated vector wins somewhere
+    return md, opts, states, expected
+
+
+@pytest.mark.parametrize("horizon", [1, 2, 3])
+@pytest.mark.parametrize("delay_comp", [False, True], ids=["no-delay", "delay-comp"])
+def test_first_minimum_wins_in_sequence_order(horizon, delay_comp):
+    """Exact ties between sequences: with a repeated vector table every minimum is shared by
+    sequences whose first vectors differ (2 or 3 indices hold each vector), and decide() returns
+    the first index, one state at a time and batched; costs() holds the tie exactly."""
+    md, opts, states, expected = _repeated_vector_case(horizon, delay_comp, seed=10 * horizon + delay_comp)
+    for (i_f, v_c, io, vref, applied), want in zip(states, expected):
+        J = costs(md, opts, i_f, v_c, io, vref, applied).ravel()
+        firsts = np.flatnonzero(J == J.min()) // 7 ** (horizon - 1)
+        assert len(set(firsts.tolist())) >= 2 and firsts[0] == want          # a real tie, first = want
+        assert decide(md, opts, i_f, v_c, io, vref, applied) == want
+    cols = [np.array(c) for c in zip(*states)]
+    assert decide(md, opts, *cols[:4], cols[4]).tolist() == expected
+
+
+@pytest.mark.parametrize("horizon", [1, 2, 3])
+@pytest.mark.parametrize("delay_comp", [False, True], ids=["no-delay", "delay-comp"])
+def test_first_minimum_wins_on_ties(horizon, delay_comp):
+    """The stateful controller (its own argmin; the scalar form at horizon 1 without the delay) on
+    the same exact ties: FSMPC.step returns the first index of the winning vector."""
+    md, opts, states, expected = _repeated_vector_case(horizon, delay_comp, seed=7 + 10 * horizon + delay_comp)
+    opts = dataclasses.replace(opts, measured_io=True)      # io given, not estimated
+    c = FSMPC(SystemParams(), opts)
+    c.model = md
+    c._b2V = tuple(md.b2 * v for v in md.vectors)            # the scalar form's vector terms
+    for (i_f, v_c, io, vref, applied), want in zip(states, expected):
+        c.reset()
+        c.applied = applied
+        x = np.array([i_f.real, i_f.imag, v_c.real, v_c.imag, io.real, io.imag, vref.real, vref.imag])
+        assert c.step(x) == want
+    # at rest with a zero reference only the zero vector (index 6, 111) predicts vc = 0
+    m = MPCModel.from_params(SystemParams())
+    assert decide(m, MPCOptions(horizon=horizon), 0j, 0j, 0j, 0j) == 6
 
 
 def test_switching_term_counts_legs_from_the_vector_applied():
@@ -225,15 +390,6 @@ def test_delay_compensation_predicts_with_the_applied_vector():
     if1, vc1 = m.predict(i_f, v_c, V[applied], io)
     expect = [abs(vref * m.rot ** 2 - m.predict(if1, vc1, V[l], io)[1]) ** 2 for l in range(7)]
     assert np.allclose(J, expect)
-
-
-def test_first_minimum_wins_on_ties():
-    p = SystemParams()
-    m = MPCModel.from_params(p)
-    # at rest with a zero reference every zero-voltage prediction ties; only index 6 (111) is zero
-    assert decide(m, MPCOptions(), 0j, 0j, 0j, 0j) == 6
-    J = np.array([1.0, 0.5, 0.5, 2.0, 3.0, 0.5, 9.0])
-    assert int(np.argmin(J)) == 1
 
 
 def test_mpc_tracks_reference_on_resistive_load():

@@ -7,6 +7,7 @@ import os
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from annmpc.cli import main
@@ -441,3 +442,103 @@ def test_build_caches_keep_the_recently_used(tmp_path):
     assert left == ["_annmpc_ctl_0000000000000004", "_annmpc_ctl_0000000000000005", "mine"]
     # nothing is removed while everything beyond the newest was used within the hour
     assert prune_build_dirs(tmp_path, "_annmpc_ctl_*", keep_newest=1, now=now) == []
+
+
+# ------------------------------------------------------------------ atomic writes: the old output survives a failure
+def test_atomic_path_leaves_the_old_file_when_the_writer_raises(tmp_path):
+    """A writer that fails half-way inside ``atomic_path`` leaves the previous file byte for byte
+    and no temporary file beside it; one that succeeds replaces it whole."""
+    from annmpc.fileio import atomic_path
+    target = tmp_path / "out.json"
+    target.write_bytes(b"the old output\n")
+    with pytest.raises(RuntimeError, match="half-way"):
+        with atomic_path(target) as tmp:
+            assert Path(tmp) != target and Path(tmp).parent == target.parent
+            Path(tmp).write_bytes(b"a torn new out")             # written, then the writer fails
+            raise RuntimeError("failed half-way")
+    assert target.read_bytes() == b"the old output\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
+    with atomic_path(target) as tmp:
+        Path(tmp).write_bytes(b"the new output\n")
+        assert target.read_bytes() == b"the old output\n"        # not visible before the rename
+    assert target.read_bytes() == b"the new output\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
+
+
+def _partial_then_fail(real):
+    """A write that gets half the bytes out, then fails as a full disk does."""
+    import errno
+
+    def write(self_or_fh, data, *a, **k):
+        real(self_or_fh, data[:len(data) // 2], *a, **k)
+        raise OSError(errno.ENOSPC, "No space left on device")
+    return write
+
+
+def test_a_writer_failing_half_way_leaves_the_old_file(tmp_path, monkeypatch):
+    """The real writers (write_json, a model's save, a dataset's save), their bytes cut off half-way
+    by a full disk: a one-line error, the previous file intact, no temporary file left."""
+    from annmpc.fileio import write_json
+    from annmpc.learn.dataset import Dataset
+    from annmpc.physics.conditions import TRAINING
+    from annmpc.physics.simulate import INPUT_NAMES
+    old = {"j.json": b'{"old": true}\n', "m.json": b'{"old model": 1}\n', "d.npz": b"old dataset bytes"}
+    for name, data in old.items():
+        (tmp_path / name).write_bytes(data)
+    model = random_model()
+    ds = Dataset(np.arange(16.0).reshape(2, 8), [0, 1], [0, 0], [0, 1e-5], [TRAINING["T1"]], INPUT_NAMES)
+    with monkeypatch.context() as m:
+        m.setattr(Path, "write_bytes", _partial_then_fail(Path.write_bytes))
+        with pytest.raises(ConfigError, match="cannot write .*j.json: No space left on device"):
+            write_json(tmp_path / "j.json", {"new": list(range(100))})
+        with pytest.raises(ConfigError, match="cannot write .*m.json: No space left"):
+            model.save(tmp_path / "m.json")
+    real_savez = np.savez
+
+    def savez(fh, **arrays):                   # the archive half-written, then the disk is full
+        import errno
+        import io
+        buf = io.BytesIO()
+        real_savez(buf, **arrays)
+        fh.write(buf.getvalue()[:len(buf.getvalue()) // 2])
+        fh.flush()
+        raise OSError(errno.ENOSPC, "No space left on device")
+    with monkeypatch.context() as m:
+        m.setattr(np, "savez", savez)
+        with pytest.raises(ConfigError, match="cannot write .*d.npz: No space left"):
+            ds.save(tmp_path / "d.npz")
+    assert _tree(tmp_path) == old                              # no torn file, no temporary one
+    # unpatched, the same writers replace the files (the failures above were the patches')
+    write_json(tmp_path / "j.json", {"new": 1})
+    ds.save(tmp_path / "d.npz")
+    assert json.loads((tmp_path / "j.json").read_text()) == {"new": 1}
+    from annmpc.learn.dataset import load_dataset
+    np.testing.assert_array_equal(load_dataset(tmp_path / "d.npz").X, ds.X)
+
+
+def test_atomic_dir_puts_the_old_folder_back_when_the_swap_fails(tmp_path, monkeypatch):
+    """The rename of the new folder onto the target fails (after the old one was moved aside):
+    the previous folder is back, byte for byte, and no temporary folder (.new- or .old-) is left."""
+    from annmpc import fileio
+    target = _generate(tmp_path / "gen")
+    before = _tree(target)
+    assert (target / "manifest.json").is_file() and len(before) > 1
+    real = os.replace
+    calls = []
+
+    def replace(src, dst):
+        calls.append((Path(src).name, Path(dst).name))
+        if Path(dst) == target and ".new-" in Path(src).name:
+            import errno
+            raise OSError(errno.EIO, "Input/output error")
+        return real(src, dst)
+    monkeypatch.setattr(fileio.os, "replace", replace)
+    with pytest.raises(ConfigError, match="cannot write .*gen: Input/output error"):
+        with fileio.atomic_dir(target) as tmp:
+            (Path(tmp) / "manifest.json").write_text("{}")       # the new folder's content
+            (Path(tmp) / "new.c").write_text("int x;\n")
+    # the swap was reached: the old folder moved aside, the new one's rename refused
+    assert any(s == "gen" and ".old-" in d for s, d in calls), calls
+    assert any(".new-" in s and d == "gen" for s, d in calls), calls
+    assert _tree(target) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["gen"]

@@ -217,3 +217,83 @@ def test_frame_and_crc_match_the_target():
     assert P.crc16(b"123456789") == 0x29B1                  # the CRC-16/CCITT-FALSE check value
     f = pil.frame(7, P.PIL_HELLO)
     assert f[0] == P.PIL_SOF and f[1:5] == bytes([0, 0, 7, P.PIL_HELLO]) and len(f) == 7
+
+
+# ---------------------------------------------------------------- the host's sequence check, over a fake port
+def _reply_frame(seq: int, typ: int, payload: bytes = b"") -> bytes:
+    """A frame built here from the protocol (SOF, length, seq, type, payload, CRC-16 of the four
+    header bytes after SOF and the payload), not with pil.frame."""
+    import struct
+    body = struct.pack("<HBB", len(payload), seq & 0xFF, typ) + payload
+    return bytes([P.PIL_SOF]) + body + struct.pack("<H", P.crc16(body))
+
+
+class FakeSerial:
+    """What PILLink uses of a pyserial port. Each request written is answered by ``answer(seq, typ)``:
+    the bytes queued for the host to read."""
+
+    def __init__(self, answer):
+        self.answer, self.rx, self.requests, self.timeout = answer, b"", [], None
+
+    def write(self, data: bytes) -> int:
+        assert data[0] == P.PIL_SOF and len(data) == 7 + int.from_bytes(data[1:3], "little")
+        seq, typ = data[3], data[4]
+        self.requests.append((seq, typ, data[5:-2]))
+        self.rx += self.answer(seq, typ)
+        return len(data)
+
+    def read(self, n: int) -> bytes:
+        out, self.rx = self.rx[:n], self.rx[n:]
+        return out
+
+    def flush(self):
+        pass
+
+    def reset_input_buffer(self):
+        self.rx = b""
+
+    def close(self):
+        pass
+
+
+def _fake_link(answer):
+    ser = FakeSerial(answer)
+    return pil.PILLink(ser, "/dev/fake", {}, timeout=TIMEOUT), ser
+
+
+def test_reply_frame_is_pil_frame():
+    typ = P.PIL_STEP | P.PIL_REPLY
+    assert _reply_frame(9, typ, b"\x01\x02\x03") == pil.frame(9, typ, b"\x01\x02\x03")
+    assert _reply_frame(300, typ) == pil.frame(300, typ)          # the number is one byte (300 & 0xFF)
+
+
+@pytest.mark.parametrize("stale_seqs", [
+    lambda s: [s - 1],                                   # one late answer to the previous request
+    lambda s: [s - 1, s - 2, s + 7],                     # several, any earlier (or garbled) numbers
+    lambda s: [s - 1 - i for i in range(pil.STALE_LIMIT)],   # the most that are skipped
+])
+def test_stale_replies_are_skipped(stale_seqs):
+    """Frames of an earlier sequence number (their own payloads; one a NAK) are skipped: the reply
+    with the request's number is the one returned."""
+    def answer(seq, typ):
+        stale = b"".join(_reply_frame(s, P.PIL_NAK if i == 0 else typ | P.PIL_REPLY, b"\x02" if i == 0 else b"stale")
+                         for i, s in enumerate(stale_seqs(seq)))
+        return stale + _reply_frame(seq, typ | P.PIL_REPLY, b"fresh" + bytes([seq]))
+    link, ser = _fake_link(answer)
+    assert link.request(P.PIL_RESET, b"\x00", what="reset") == b"fresh\x01"
+    link.seq = 0xFF                                      # the number wraps: 0 follows 255
+    assert link.request(P.PIL_STEP, b"\x03" + bytes(32), what="step") == b"fresh\x00"
+    assert [(s, t) for s, t, _ in ser.requests] == [(1, P.PIL_RESET), (0, P.PIL_STEP)]
+    assert ser.rx == b""                                 # every queued frame was consumed
+
+
+def test_too_many_stale_replies_are_an_error():
+    """STALE_LIMIT + 1 frames out of sequence (even with the right one queued after them): a
+    one-line PILError naming the request and its sequence number, at once."""
+    def answer(seq, typ):
+        stale = b"".join(_reply_frame(seq - 1 - i, typ | P.PIL_REPLY, b"stale") for i in range(pil.STALE_LIMIT + 1))
+        return stale + _reply_frame(seq, typ | P.PIL_REPLY, b"fresh")
+    link, _ser = _fake_link(answer)
+    link.seq = 41
+    msg = _one_line_error(lambda: link.request(P.PIL_STEP, b"\x00", what="step"), "out of sequence", limit=TIMEOUT)
+    assert "/dev/fake" in msg and "step, seq 42" in msg
