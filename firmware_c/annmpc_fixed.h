@@ -93,10 +93,19 @@ static inline int32_t annmpc_mpy16(int16_t a, int16_t b)
     return (int32_t)a * (int32_t)b;
 }
 
-/* Arithmetic shift by a signed amount chosen by the generator (left if negative). */
+/* Arithmetic shift by a signed amount chosen by the generator (left if negative, saturating).
+ * The left shift compares with the int32 limits shifted right instead of forming a 64-bit
+ * product: no 64-bit run-time-support call on the C28x, and the multiply by 2^n is exact. */
 static inline int32_t annmpc_shift32(int32_t x, int sh)
 {
-    return (sh >= 0) ? (x >> sh) : annmpc_sat32((int64_t)x * ((int64_t)1 << (-sh)));
+    int n = -sh;
+    int32_t lim;
+    if (sh >= 0) { return x >> sh; }
+    if (n >= 31) { return (x > 0) ? ANNMPC_INT32_MAX : ((x < 0) ? ANNMPC_INT32_MIN : 0); }
+    lim = ANNMPC_INT32_MAX >> n;                  /* 2^(31-n) - 1: the largest x that fits */
+    if (x > lim) { return ANNMPC_INT32_MAX; }
+    if (x < -lim - 1) { return ANNMPC_INT32_MIN; }
+    return x * ((int32_t)1 << n);
 }
 
 #endif /* ANNMPC_FIXED_H */
