@@ -24,7 +24,9 @@
  * --delay-comp. The paper's network and the FS-MPC without --delay-comp assume the decision is
  * applied at once: `annmpc sil --delay` shows what the delay costs them. */
 #if !defined(ANNMPC_BOARD_CONTROLLER_DELAY_COMPENSATED) || !ANNMPC_BOARD_CONTROLLER_DELAY_COMPENSATED
-#ifndef ANNMPC_BOARD_ACCEPT_DELAY
+#if !defined(ANNMPC_BOARD_ACCEPT_DELAY) && defined(__TI_STRICT_ANSI_MODE__) && __TI_STRICT_ANSI_MODE__
+#warn "the ISR's controller was not built for a decision applied one period late: regenerate it with make firmware PROFILE=hardware (ANN) or --delay-comp (FS-MPC), or define ANNMPC_BOARD_ACCEPT_DELAY"
+#elif !defined(ANNMPC_BOARD_ACCEPT_DELAY)       /* cl2000 takes #warning in its default relaxed mode, #warn under --strict_ansi (SPRU514Z 2.5.3) */
 #warning "the ISR's controller was not built for a decision applied one period late: regenerate it with make firmware PROFILE=hardware (ANN) or --delay-comp (FS-MPC), or define ANNMPC_BOARD_ACCEPT_DELAY"
 #endif
 #endif
