@@ -426,7 +426,10 @@ def _hardware(d):
     (lambda d: (_hardware(d), d.update(expert={"delay_comp": "yes"})), ("delay_comp must be true or false",)),
     (lambda d: (_hardware(d), d.update(plant=None)), ("a hardware network declares its plant",)),
     (lambda d: (_hardware(d), d.update(expert={"delay_comp": False})), ("a hardware network declares",)),
-    (lambda d: d["scaling"].update(x_min=[-1.7e308] * 8, x_max=[1.7e308] * 8), ("overflows",))])
+    (lambda d: d["scaling"].update(x_min=[-1.7e308] * 8, x_max=[1.7e308] * 8), ("overflows",)),
+    (lambda d: d["weights"]["layers"][0].update(b=["1.0"] * len(d["weights"]["layers"][0]["b"])),
+     ("b is not a numeric array",)),
+    (lambda d: d["scaling"].update(x_min=[True] * 8), ("x_min is not a numeric array",))])
 def test_a_model_file_with_fields_of_another_type_is_one_line(tmp_path, edit, needles):
     path = _model_file(tmp_path, edit)
     for cmd in (("simulate", "--controller", "ann", "--model", path, "--t-end", "0.001"),

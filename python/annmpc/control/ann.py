@@ -234,7 +234,10 @@ def _array(d: dict, key: str, where: str, shape: tuple | None = None) -> np.ndar
     if not isinstance(d, dict) or key not in d:
         raise ConfigError(f"{where}: missing {key!r}")
     try:
-        a = np.asarray(d[key], dtype=float)
+        a = np.asarray(d[key])
+        if a.dtype.kind not in "fiu":       # strings ("1.0"), booleans, ragged lists: not weights
+            raise ValueError
+        a = a.astype(float)
     except (TypeError, ValueError):
         raise ConfigError(f"{where}: {key} is not a numeric array") from None
     if shape is not None and a.shape != shape:
