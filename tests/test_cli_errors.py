@@ -482,3 +482,16 @@ def test_reproduce_refuses_figures_of_cases_it_does_not_run(tmp_path):
 def test_export_says_a_directory_is_a_directory(tmp_path):
     _one_line_error(run_cli("export", "--onnx", tmp_path / "m.onnx", "--model", tmp_path, check=False),
                     "is a directory", "model.json file")
+
+
+@pytest.mark.parametrize("args, needles", [
+    (("--horizon", "2"), ("--horizon:", "hardware network's own expert (horizon 1")),
+    (("--lambda-u", "5", "--measured-io"), ("--measured-io, --lambda-u", "drop them")),
+    (("--seed", "3"), ("--seed", "as trained"))])
+def test_firmware_refuses_options_a_given_hardware_network_would_override(tmp_path, args, needles):
+    """A hardware network's firmware FS-MPC is its own expert and the network is as trained: an
+    FS-MPC option that contradicts the expert, or a training seed, used to be dropped silently."""
+    path = _model_file(tmp_path, _hardware)
+    out = tmp_path / "fw"
+    _one_line_error(run_cli("firmware", "--model", path, *args, "--out", out, check=False), *needles)
+    assert not out.exists()

@@ -33,8 +33,13 @@ def _hardware_spec(a, params):
     if a.delay_comp:
         raise UsageError("--delay-comp is implied by --profile hardware (its expert is delay-compensated)")
     return hardware_spec_from(params, horizon=a.horizon, lambda_u=a.lambda_u, rated_R=a.rated_R, hidden=a.hidden,
-                              dagger_rounds=a.dagger_rounds, seed=a.seed, features=a.features,
+                              dagger_rounds=a.dagger_rounds, seed=a.seed or 0, features=a.features,
                               max_fail=a.max_fail, epochs=a.epochs, targets=a.targets)
+
+
+# the FS-MPC options: (flag, MPCOptions field, the parser's default)
+MPC_FLAGS = (("--delay-comp", "delay_comp", False), ("--horizon", "horizon", 1), ("--measured-io", "measured_io", False),
+             ("--lambda-u", "lambda_u", 0.0))
 
 
 def training_record(meta: dict) -> tuple:
@@ -70,7 +75,8 @@ def cmd_firmware(a) -> int:
     if a.profile == "paper" and any(getattr(a, dest) is not None for _, dest in HARDWARE_TRAINING):
         raise UsageError(f"{', '.join(flags[:-1])} and {flags[-1]} apply to --profile hardware")
     if a.model:
-        given = [f for f, dest in (("--hidden", "hidden"),) + HARDWARE_TRAINING if getattr(a, dest) is not None]
+        given = [f for f, dest in (("--hidden", "hidden"), ("--seed", "seed")) + HARDWARE_TRAINING
+                 if getattr(a, dest) is not None]
         if given:
             raise UsageError(f"{', '.join(given)} {'shapes' if len(given) == 1 else 'shape'} the network trained "
                              f"here; with --model the network is {a.model} as trained: drop "
@@ -86,7 +92,7 @@ def cmd_firmware(a) -> int:
         X_train = cached_hardware_inputs(Path(a.cache), spec)
     else:
         from ..learn.pipeline import ensure_model
-        mpath, ds = ensure_model(Path(a.cache), 70, hidden=a.hidden or 15, seed=a.seed, quiet=quiet)
+        mpath, ds = ensure_model(Path(a.cache), 70, hidden=a.hidden or 15, seed=a.seed or 0, quiet=quiet)
         X_train = ds.X
     model, sha = load_model_file(mpath)
     check_use(model, params, where=str(mpath))
@@ -99,8 +105,16 @@ def cmd_firmware(a) -> int:
         raise UsageError(f"{mpath} is {a_or_an(model.profile)} network, not a hardware one (drop --profile hardware)")
     mpc = mpc_options_from_args(a)
     if model.profile == "hardware":
-        # the firmware's FS-MPC is the network's own expert
-        mpc = MPCOptions.from_dict({"delay_comp": True, **(model.expert or {})})
+        # the firmware's FS-MPC is the network's own expert: an MPC option that contradicts it is refused
+        expert = MPCOptions.from_dict({"delay_comp": True, **(model.expert or {})})
+        clash = [flag for flag, field, default in MPC_FLAGS
+                 if getattr(mpc, field) != default and getattr(mpc, field) != getattr(expert, field)]
+        if clash:
+            raise UsageError(f"{', '.join(clash)}: the firmware's FS-MPC is the hardware network's own expert "
+                             f"(horizon {expert.horizon}, lambda_u {expert.lambda_u:g}, measured io "
+                             f"{'on' if expert.measured_io else 'off'}) from {mpath}: drop {'it' if len(clash) == 1 else 'them'} "
+                             "or train a network for that expert")
+        mpc = expert
     from ..codegen.ann_gen import fixed_tanh_for
     direct = [f"q{w}" for w in (16, 32) if fixed_tanh_for(a.fixed_tanh, w) == "direct"]   # q16 by default
     extra = {"model_file": str(mpath)}
@@ -205,12 +219,12 @@ def register(sub) -> None:
     p.add_argument("--hidden", type=int_in(1, 1024),
                    help="hidden units of the network trained here (default 15 paper; hardware 8 / 11 / 12 at "
                         "horizon 1 / 2 / 3)")
-    p.add_argument("--seed", type=int_in(0, 2**63 - 1), default=0, help="training seed of the default model (default 0)")
+    p.add_argument("--seed", type=int_in(0, 2**63 - 1), help="training seed of the network trained here (default 0)")
     p.add_argument("--tanh", choices=("table", "libm"), default="table",
                    help="float ANN activation: table + linear interpolation (default) or libm tanhf")
     p.add_argument("--fixed-tanh", choices=("auto", "interp", "direct"), default="auto",
                    help="fixed-point ANN tanh: interp (256 lines, max error ~1e-4), direct (one read of a "
-                        "1,281-entry table, no interpolation: max error ~2e-3, 7 (q16) / 9 (q32) worst-case C28x "
+                        "1,281-entry table, no interpolation: max error ~2e-3, 7 (q16) / 10 (q32) worst-case C28x "
                         "cycles less per hidden unit) or auto (default: direct in q16, whose inputs' steps matter "
                         "more than the table's error, interp in q32)")
     p.add_argument("--margin", type=si_value(lo=0.5, hi=100.0, lo_open=False),
