@@ -542,3 +542,33 @@ def test_atomic_dir_puts_the_old_folder_back_when_the_swap_fails(tmp_path, monke
     assert any(".new-" in s and d == "gen" for s, d in calls), calls
     assert _tree(target) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["gen"]
+
+
+def test_a_firmware_folder_carries_its_model_and_works_moved_and_without_the_source(tmp_path, model_file):
+    """The model the controllers were generated from is copied into the folder as model.json (byte
+    for byte: the manifest's sha256) and the manifest names the copy, so sil works on the folder
+    moved elsewhere, run from another directory, after the source (a cache entry) is gone."""
+    import hashlib
+    import shutil
+    import subprocess
+    import sys
+    source = model_file.read_bytes()
+    out = tmp_path / "fw"
+    rc = main(["firmware", "--model", str(model_file), "--out", str(out), "--golden-steps", "10"])
+    assert rc == 0
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["model_file"] == "model.json" and m["model_source"] == str(model_file)
+    assert (out / "model.json").read_bytes() == source
+    assert m["model"]["sha256"] == hashlib.sha256(source).hexdigest() == m["files"]["model.json"]
+    model_file.unlink()
+    moved = tmp_path / "elsewhere" / "fw"
+    shutil.move(str(out), str(moved))
+    elsewhere = tmp_path / "cwd"
+    elsewhere.mkdir()
+    (elsewhere / "model.json").write_text("{}")         # a user's own model.json where sil runs: not read
+    exe = Path(sys.executable).with_name("annmpc")
+    p = subprocess.run([str(exe), "sil", "--firmware", str(moved), "--cases", "RL", "--t-end", "0.11",
+                        "--controllers", "ann_f32", "--no-progress", "--json"], capture_output=True, text=True,
+                       cwd=elsewhere, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["rows"]

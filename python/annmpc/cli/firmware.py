@@ -117,7 +117,7 @@ def cmd_firmware(a) -> int:
         mpc = expert
     from ..codegen.ann_gen import fixed_tanh_for
     direct = [f"q{w}" for w in (16, 32) if fixed_tanh_for(a.fixed_tanh, w) == "direct"]   # q16 by default
-    extra = {"model_file": str(mpath)}
+    extra = {}
     if X_train is not None and X_train.shape[1] == model.inputs:
         extra["tanh_table_decision_agreement"] = tanh_agreement(model, X_train)
         if direct:
@@ -131,7 +131,7 @@ def cmd_firmware(a) -> int:
                            i_range=a.i_range)
     try:
         manifest = generate_firmware(model, params, a.out, opts, model_sha256=sha, extra=extra,
-                                     steps=a.golden_steps)
+                                     steps=a.golden_steps, model_path=mpath)
     except ValueError as e:           # range analysis cannot fit a format: a user-visible limit
         raise ConfigError(f"code generation failed: {e}") from None
     words = manifest["porting_kit"]["selftest"]["c28x_words"]
@@ -171,6 +171,12 @@ def cmd_firmware(a) -> int:
         print(f"  fixed-point tanh, direct table ({' and '.join(direct)}): max error {manifest['model']['fixed_tanh_max_error']:.2e}, decisions "
               f"equal to exact tanh on {100 * manifest['fixed_tanh_decision_agreement']:.3f} % of the training inputs "
               f"(float64, before rounding to Q15/Q30)")
+    if model.profile == "paper":
+        print(f"  note: the paper profile's network imitates the paper's FS-MPC, which assumes each decision is "
+              f"applied at once; a DSP applies it one period late (the F28335 example's ISR does): for the board, "
+              f"`annmpc firmware --profile hardware --horizon 1` with the same plant options (`make firmware "
+              f"PROFILE=hardware HORIZON=1` for the default plant) trains a network for this plant on the "
+              f"delay-compensated FS-MPC")
     if Path(a.out).resolve() == Path(DEFAULT_FIRMWARE).resolve():
         print("next: `make sil` checks the C against Python, `annmpc selftest` runs the golden vectors on host and "
               "Cortex-M4F, `make budget` estimates C28x cycles")

@@ -448,9 +448,11 @@ BEFORE_KERNELS_NOTE = ("worst-case cycles of the same network before the repeate
                        "dot products, per-element loads), `annmpc budget` at commit 889aef1")
 
 MEASURE_ON_BOARD = (
-    "CpuTimer0: stop it, load PRD = 0xFFFFFFFF, start; read CpuTimer0Regs.TIM.all before and after "
-    "PREFIX_step; cycles = before - after (the counter counts down at SYSCLKOUT = 150 MHz); subtract the "
-    "cost of two reads measured back to back; take the maximum over a few fundamental cycles.",
+    "CPU timer 1, as the generated self-test and PIL target do it (annmpc_cycles.h, ANNMPC_CYCLES_F28335; "
+    "ANNMPC_CYCLES_F28335_TIMER=CpuTimer0Regs if an RTOS owns timer 1): stop it, load PRD = 0xFFFFFFFF, "
+    "start; read CpuTimer1Regs.TIM.all before and after PREFIX_step; cycles = before - after (the counter "
+    "counts down at SYSCLKOUT = 150 MHz); subtract the cost of two reads measured back to back; take the "
+    "maximum over a few fundamental cycles (the boot self-test of f28335_example/main.c does all of it).",
     "GPIO toggle: set a spare GPIO at ISR entry and clear it at exit (firmware_c/f28335_example/"
     "annmpc_isr.c uses GPIO31) and read the pulse width on a scope: the whole ISR, ADC reads and PWM "
     "update included; the duty cycle at Ts is the share of the period.",
@@ -458,7 +460,7 @@ MEASURE_ON_BOARD = (
     "and compare with the RAM/flash columns; a variant that differs by more than the best-worst spread "
     "points at an assumption above (no RPTB, inlining, saturation mapping).",
     "The repeat reading (Verdict): time one row alone, e.g. RPT #15 || DMAC against RPT #7 || DMAC "
-    "between two CpuTimer0 reads; the difference is 8 cycles either way, the intercept tells whether a "
+    "between two CPU timer reads; the difference is 8 cycles either way, the intercept tells whether a "
     "row of N + 1 executions costs N + 2 with its RPT or N + 3.",
 )
 

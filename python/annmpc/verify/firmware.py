@@ -63,7 +63,7 @@ class Firmware:
         if not rec:
             raise ConfigError(f"{self.dir}/manifest.json does not name its model: pass --model model.json")
         p = Path(rec)
-        for cand in (p, self.dir / p, self.dir.parent.parent / p):
+        for cand in (self.dir / p, p, self.dir.parent.parent / p):     # the folder's own copy first
             if cand.is_file():
                 return cand
         raise ConfigError(f"the model {rec} named by {self.dir}/manifest.json is missing: pass --model "

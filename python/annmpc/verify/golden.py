@@ -221,14 +221,25 @@ def golden_sets(bundle, model, params: SystemParams, opts, steps: int = STEPS) -
     return out
 
 
+MODEL_COPY = "model.json"          # the network, copied into the folder it was generated into
+
+
 def generate_firmware(model, params: SystemParams, out_dir, opts=None, *, model_sha256: str = "",
-                      extra: dict | None = None, steps: int = STEPS) -> dict:
+                      extra: dict | None = None, steps: int = STEPS, model_path=None) -> dict:
     """``make firmware``: the controllers (codegen.firmware.build), their golden vectors, the
-    self-test, the PIL target and the board header, written in one atomic step."""
+    self-test, the PIL target and the board header, written in one atomic step. With
+    ``model_path`` the model file is copied in as model.json (byte for byte, so its sha256 is the
+    manifest's) and the manifest names that copy: the folder is self-contained."""
+    from pathlib import Path
+
     from ..codegen import firmware as fwm
     from ..codegen import porting
     opts = opts or fwm.FirmwareOptions()
+    if model_path is not None:
+        extra = {**(extra or {}), "model_file": MODEL_COPY, "model_source": str(model_path)}
     bundle = fwm.build(model, params, opts, model_sha256=model_sha256, extra=extra)
     sets = golden_sets(bundle, model, params, opts, steps)
     porting.add_porting_kit(bundle, sets)
+    if model_path is not None:
+        bundle.files[MODEL_COPY] = Path(model_path).read_bytes().decode("utf-8")
     return fwm.write(bundle, out_dir)
