@@ -255,6 +255,17 @@ def test_budget_cli_writes_report_json_and_chart(firmware, tmp_path):
     p = run_cli("budget", "--firmware", d, "--out", out)
     assert "ESTIMATES" in p.stdout
     data = json.loads((out / "budget.json").read_text())
+    # the terminal names the firmware's own period (30 us here), marks the rows it does not contain
+    # and gives the flash figure the verdict (RAM) leaves out
+    ts_us = 1e6 * data["manifest"]["plant"]["Ts"]
+    assert f"the firmware's Ts = {ts_us:g} us" in p.stdout and ts_us != 25
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("  ") and "% of 25 us" in ln]
+    assert len(lines) == len(data["controllers"])
+    for ln, r in zip(lines, data["controllers"]):
+        assert ("(comparison: not in this firmware)" in ln) == (r["variant"] != "default"), ln
+        assert f"{100 * r['estimate']['us']['ram']['worst'] / ts_us:5.1f} % of Ts" in ln, ln
+    worst_flash = max(r["estimate"]["flash"]["worst"] for r in data["controllers"] if r["variant"] == "default")
+    assert f"worst up to {worst_flash:,.0f} cycles" in p.stdout
     assert (out / "budget.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     report = (out / "report.md").read_text()
     assert "model estimate, not a measurement" in report and "How to measure on the board" in report

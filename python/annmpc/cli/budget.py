@@ -60,17 +60,28 @@ def cmd_budget(a) -> int:
     print(f"{data['target']['cpu']}: cycle ESTIMATES per control step (cost model {Path(data['target']['cost_model']).name}); "
           f"goal worst <= {g['limit_cycles']:,} cycles ({100 * g['fraction']:.0f} % of {g['period_us']:g} us; "
           f"the 16-bit ANN {g['q16_ann_limit_cycles']:,}, {100 * g['q16_ann_fraction']:.0f} %)")
+    ts_us = 1e6 * float(data["manifest"]["plant"]["Ts"])
+    own = abs(ts_us - 25.0) > 1e-9                     # the firmware's own period, beside the goal's 25 us
+    print(f"  code and tables in RAM (ramfuncs); the firmware's Ts = {ts_us:g} us"
+          + ("" if not own else " (its share in the last column)"))
     for r in data["controllers"]:
         e = r["estimate"]
         ok = ("meets" if e["goal"]["meets"] else "MISSES") + f" goal {e['goal']['limit_cycles']:,}"
+        extra = "" if r["variant"] == "default" else "  (comparison: not in this firmware)"
+        share = f"  {100 * e['us']['ram']['worst'] / ts_us:5.1f} % of Ts" if own else ""
         print(f"  {label(r):<22} best {e['ram']['best']:>7,.0f}  worst {e['ram']['worst']:>7,.0f} cycles  "
               f"{e['us']['ram']['worst']:6.2f} us = {e['periods'][0]['ram']['percent_worst']:6.1f} % of 25 us  "
-              f"[{ok}]{check_mark(r)}")
+              f"[{ok}]{check_mark(r)}{share}{extra}")
         if r.get("measured"):
             m = r["measured"]
             print(f"  {'':<22} measured {m['cycles_max']:>7,} cycles max on {m['target']}: cost model error "
                   f"{m['error_percent']['mean']:+.1f} % (mean), {m['error_percent']['worst']:+.1f} % (worst)"
                   + ("" if m["selftest_passed"] else f"; SELF-TEST FAILED ({m['mismatches']} mismatches)"))
+    flash = max((r for r in data["controllers"] if r["variant"] == "default"),
+                key=lambda r: r["estimate"]["us"]["flash"]["worst"])
+    fe = flash["estimate"]
+    print(f"  from flash instead (code not copied to RAM): worst up to {fe['flash']['worst']:,.0f} cycles, "
+          f"{100 * fe['us']['flash']['worst'] / ts_us:.0f} % of Ts ({label(flash)}): report.md, column flash")
     for o in (data.get("measured") or {}).get("not_compared", []):
         print(f"  measured {o['controller']} on {o['target']} not compared: {o['reason']}")
     print(f"wrote {out / 'report.md'}, {out / 'budget.json'}, {out / 'budget.png'}")
