@@ -331,6 +331,8 @@ def test_cli_sil_table(fw_dir):
     r = run_cli("sil", "--firmware", fw_dir, "--cases", "S20", "--controllers", "mpc_q32", "--t-end", "0.11",
                 "--no-progress")
     assert "mpc_q32" in r.stdout and "bit-exact on every step" in r.stdout
+    assert "C src: fw = the firmware's own C, regen = " in r.stdout          # the columns explained
+    assert r.stdout.strip().splitlines()[-1].startswith("verdict: PASS (exit status 0)") and r.returncode == 0
 
 
 @pytest.mark.parametrize("args,msg", [

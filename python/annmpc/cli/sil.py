@@ -53,6 +53,7 @@ def print_table(report: dict, out=sys.stdout) -> None:
     print("  ".join("-" * x for x in w), file=out)
     for t in table:
         print(line(t), file=out)
+    print(LEGEND, file=out)
     a = report["acceptance"]
     print("", file=out)
     if a["float32_agree"] is not None:
@@ -87,6 +88,18 @@ def print_table(report: dict, out=sys.stdout) -> None:
     if W:
         print(f"THD = mean of {'/'.join(map(str, W))} consecutive 2-cycle windows from {report['thd_start_s']:g} s "
               f"(steady state; +-2se: the sampling error of dTHD from the window-to-window scatter)", file=out)
+    print(f"verdict: {'FAIL (exit status 1)' if a['hard_failure'] else 'PASS (exit status 0)'}: the exit status "
+          f"checks that the C computes what its Python reference does (float32 disagreements only at near ties, "
+          f"fixed point bit-exact with its emulation); the THD lines compare control quality and do not set it",
+          file=out)
+
+
+LEGEND = ("  C src: fw = the firmware's own C, regen = its FS-MPC regenerated for this case's plant (the C "
+          "baked for another Ts, L, C would not be comparable); agree ref: decisions equal to the Python "
+          "reference stepped on the same inputs; dis (tie): disagreements (of which near ties, within the "
+          "float32 rounding bound); agree float / exact: the C against the float design / the float64 "
+          "network with exact tanh; THD C / py: the C in the loop / Python in the loop; dTHD: their relative "
+          "difference")
 
 
 def _expert_text(o: dict) -> str:
