@@ -39,7 +39,7 @@ def cmd_budget(a) -> int:
     from ..report import measured as meas
     from ..report.budget_report import chart, check_mark, label, render_markdown
     out = check_out_dir(a.out, "--out")
-    inputs = [("--measured", a.measured), ("--target", a.target if Path(a.target).suffix else None)]
+    inputs = [("--measured", a.measured), ("--target", budget.target_path(a.target))]
     for name in OUTPUT_FILES:
         check_out_file(out / name, inputs=inputs)
     budget.load_target(a.target)                 # a bad cost model fails before the work, naming the field
@@ -61,7 +61,7 @@ def cmd_budget(a) -> int:
           f"goal worst <= {g['limit_cycles']:,} cycles ({100 * g['fraction']:.0f} % of {g['period_us']:g} us; "
           f"the 16-bit ANN {g['q16_ann_limit_cycles']:,}, {100 * g['q16_ann_fraction']:.0f} %)")
     ts_us = 1e6 * float(data["manifest"]["plant"]["Ts"])
-    own = abs(ts_us - 25.0) > 1e-9                     # the firmware's own period, beside the goal's 25 us
+    own = abs(ts_us - g["period_us"]) > 1e-9           # the firmware's own period, beside the goal's
     print(f"  code and tables in RAM (ramfuncs); the firmware's Ts = {ts_us:g} us"
           + ("" if not own else " (its share in the last column)"))
     for r in data["controllers"]:

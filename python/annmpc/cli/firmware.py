@@ -37,9 +37,9 @@ def _hardware_spec(a, params):
                               max_fail=a.max_fail, epochs=a.epochs, targets=a.targets)
 
 
-# the FS-MPC options: (flag, MPCOptions field, the parser's default)
-MPC_FLAGS = (("--delay-comp", "delay_comp", False), ("--horizon", "horizon", 1), ("--measured-io", "measured_io", False),
-             ("--lambda-u", "lambda_u", 0.0))
+# the FS-MPC options: (flag, MPCOptions field); an option left at MPCOptions' default was not given
+MPC_FLAGS = (("--delay-comp", "delay_comp"), ("--horizon", "horizon"), ("--measured-io", "measured_io"),
+             ("--lambda-u", "lambda_u"))
 
 
 def training_record(meta: dict) -> tuple:
@@ -107,8 +107,9 @@ def cmd_firmware(a) -> int:
     if model.profile == "hardware":
         # the firmware's FS-MPC is the network's own expert: an MPC option that contradicts it is refused
         expert = MPCOptions.from_dict({"delay_comp": True, **(model.expert or {})})
-        clash = [flag for flag, field, default in MPC_FLAGS
-                 if getattr(mpc, field) != default and getattr(mpc, field) != getattr(expert, field)]
+        unset = MPCOptions()
+        clash = [flag for flag, field in MPC_FLAGS
+                 if getattr(mpc, field) != getattr(unset, field) and getattr(mpc, field) != getattr(expert, field)]
         if clash:
             raise UsageError(f"{', '.join(clash)}: the firmware's FS-MPC is the hardware network's own expert "
                              f"(horizon {expert.horizon}, lambda_u {expert.lambda_u:g}, measured io "

@@ -40,6 +40,7 @@ def load_measured(path) -> dict:
     rows = d.get("results")
     if not isinstance(rows, list) or not rows:
         raise ConfigError(f"--measured: {p} has no results")
+    seen = {}                                   # (controller, target) -> its row
     for i, r in enumerate(rows):
         where = f"--measured: {p} results[{i}]"
         if not isinstance(r, dict):
@@ -68,12 +69,10 @@ def load_measured(path) -> dict:
             raise ConfigError(f"{where}: per_step.mean {m:g} lies outside [min, max] = [{s['min']}, {s['max']}]")
         if r["steps"] and r["unit"] == "cycles" and s["max"] == 0:
             raise ConfigError(f"{where}: per_step.max is 0 cycles, which no step takes (is the cycle hook counting?)")
-    seen = {}
-    for i, r in enumerate(rows):
         key = (r["controller"], r["target"].lower())
         if key in seen:
-            raise ConfigError(f"--measured: {p} results[{i}] measures {r['controller']} on {r['target']} again "
-                              f"(results[{seen[key]}]): keep one row per controller and target")
+            raise ConfigError(f"{where} measures {r['controller']} on {r['target']} again (results[{seen[key]}]): "
+                              "keep one row per controller and target")
         seen[key] = i
     return d
 
