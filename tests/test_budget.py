@@ -376,3 +376,16 @@ def test_direct_tanh_hint_counts_what_the_direct_firmware_executes(firmware):
         assert ann_gen.fixed_ops(alt) == ed["ops"] != ei["ops"], name
         assert budget.pseudo_counts(alt) == budget.pseudo_counts(ed["context"]), name
         assert sum(ed["ops"].values()) < sum(ei["ops"].values())
+
+
+def test_default_out_keeps_each_firmwares_report(tmp_path, monkeypatch):
+    """Without --out, the default firmware's report goes to build/budget and another folder's to
+    build/budget/<its name>: budgeting a second firmware does not replace the first one's report."""
+    from annmpc.cli.budget import DEFAULT_OUT, default_out
+    from annmpc.fileio import DEFAULT_FIRMWARE
+    monkeypatch.chdir(tmp_path)
+    assert default_out(DEFAULT_FIRMWARE) == DEFAULT_OUT
+    assert default_out(tmp_path / DEFAULT_FIRMWARE) == DEFAULT_OUT          # the same folder, absolute
+    assert default_out(tmp_path / "elsewhere" / "fw_hw") == DEFAULT_OUT / "fw_hw"
+    assert default_out("fw_hw/") == DEFAULT_OUT / "fw_hw"
+    assert default_out(tmp_path / "fw_a") != default_out(tmp_path / "fw_b")

@@ -21,7 +21,9 @@ def register(sub) -> None:
                                    "emulated Cortex-M4F, and the cost model's calibration against TI kernels. "
                                    "Writes report.md, budget.json and budget.png.")
     add_firmware_arg(b, "folder with manifest.json", type=Path, default=DEFAULT_FIRMWARE)
-    b.add_argument("--out", type=Path, default=DEFAULT_OUT, metavar="DIR", help=f"output folder (default {DEFAULT_OUT})")
+    b.add_argument("--out", type=Path, metavar="DIR",
+                   help=f"output folder (default {DEFAULT_OUT} for the default firmware, {DEFAULT_OUT}/NAME for "
+                        f"--firmware .../NAME, so one firmware's report does not replace another's)")
     b.add_argument("--target", default="f28335", help="cost model: a name in codegen/targets/ or a .toml path")
     b.add_argument("--measured", type=Path, metavar="FILE.json",
                    help="cycles measured on the target (the self-test's JSON: `annmpc selftest --targets pil "
@@ -33,12 +35,21 @@ def register(sub) -> None:
     b.set_defaults(func=cmd_budget)
 
 
+def default_out(firmware) -> Path:
+    """Where the report goes without --out: build/budget for the default firmware folder, else a
+    subfolder named after the firmware folder."""
+    fw = Path(firmware).resolve()
+    if fw == DEFAULT_FIRMWARE.resolve() or not fw.name:
+        return DEFAULT_OUT
+    return DEFAULT_OUT / fw.name
+
+
 def cmd_budget(a) -> int:
     from ..fileio import check_out_dir, check_out_file, write_json, write_text
     from ..report import budget
     from ..report import measured as meas
     from ..report.budget_report import chart, check_mark, label, render_markdown
-    out = check_out_dir(a.out, "--out")
+    out = check_out_dir(a.out if a.out is not None else default_out(a.firmware), "--out")
     inputs = [("--measured", a.measured), ("--target", budget.target_path(a.target))]
     for name in OUTPUT_FILES:
         check_out_file(out / name, inputs=inputs)

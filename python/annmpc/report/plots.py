@@ -13,16 +13,33 @@ def _plt():
     return plt
 
 
-def waveforms(res, path, *, cycles: float = 2.0, title: str = "", overlay=None, overlay_label: str = "") -> None:
-    """Like the paper's Fig. 7: three-phase vc against its reference, io and if over the last
-    ``cycles`` fundamental cycles. ``overlay`` is a second SimResult drawn dashed (SIL)."""
+def title_lines(title: str, width: int = 95) -> str:
+    """The title wrapped at its " | " separators only, so no value is split from its unit; a part
+    longer than ``width`` stays whole on its own line."""
+    lines: list[str] = []
+    for part in title.split(" | "):
+        if lines and len(lines[-1]) + 3 + len(part) <= width:
+            lines[-1] += " | " + part
+        else:
+            lines.append(part)
+    return "\n".join(lines)
+
+
+def waveforms(res, path, *, cycles: float = 2.0, title: str = "", overlay=None, overlay_label: str = "",
+              thd_start: float | None = None) -> None:
+    """Like the paper's Fig. 7: three-phase vc against its reference, io and if over ``cycles``
+    fundamental cycles: from ``thd_start`` (the window the THD is computed on, named on the time
+    axis) when given, else the last ones. ``overlay`` is a second SimResult drawn dotted (SIL)."""
     check_plot(path, "")
     plt = _plt()
     p = res.params
-    t0 = res.t_fine[-1] - cycles / p.f
-    m = res.t_fine >= t0
+    if thd_start is not None:
+        t0, t1 = thd_start, thd_start + cycles / p.f
+    else:
+        t0, t1 = res.t_fine[-1] - cycles / p.f, res.t_fine[-1]
+    m = (res.t_fine >= t0 - 1e-12) & (res.t_fine <= t1 + 1e-12)
     t_ms = res.t_fine[m] * 1e3
-    fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    fig, axes = plt.subplots(3, 1, figsize=(9.5, 8), sharex=True)
     colors = ("tab:red", "tab:green", "tab:blue")
     vc, vr, io, i_f = res.phase("vc"), res.phase("vref"), res.phase("io"), res.phase("if")
     for k, name in enumerate("abc"):
@@ -31,19 +48,19 @@ def waveforms(res, path, *, cycles: float = 2.0, title: str = "", overlay=None, 
         axes[1].plot(t_ms, io[k][m], color=colors[k], lw=1.0, label=f"i_o{name}")
         axes[2].plot(t_ms, i_f[k][m], color=colors[k], lw=0.8, label=f"i_f{name}")
     if overlay is not None:
-        mo = overlay.t_fine >= t0
+        mo = (overlay.t_fine >= t0 - 1e-12) & (overlay.t_fine <= t1 + 1e-12)
         axes[0].plot(overlay.t_fine[mo] * 1e3, overlay.phase("vc")[0][mo], color="m", lw=0.8, ls=":",
                      label=overlay_label or "overlay v_ca")
     axes[0].set_ylabel("output voltage [V]")
     axes[1].set_ylabel("output current [A]")
     axes[2].set_ylabel("filter current [A]")
-    axes[2].set_xlabel("t [ms]")
+    axes[2].set_xlabel("t [ms]" + (f" (the THD window: {cycles:g} cycles from {thd_start * 1e3:g} ms)"
+                                   if thd_start is not None else f" (the last {cycles:g} cycles)"))
     for ax in axes:
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=7, ncol=4)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, borderaxespad=0.0)   # beside, not on, the peaks
     if title:
-        import textwrap
-        axes[0].set_title("\n".join(textwrap.wrap(title, 95)), fontsize=8)
+        axes[0].set_title(title_lines(title), fontsize=8)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110)
