@@ -135,6 +135,11 @@ def test_pil_selftest_over_the_link(kit, pty_target):
     r = json.loads(rep.stdout)
     assert r["mismatches"] == 0 and {x["target"] for x in r["results"]} == {"host"}
     assert all(x["steps"] == 60 and x["unit"] == "ns" for x in r["results"])
+    # the link-time estimate: one SELFTEST exchange, 7 bytes out, a count + 7 u32 per controller back
+    line = rep.stderr.strip()
+    n = len(r["results"])
+    assert len(line.splitlines()) == 1 and line.startswith("selftest: PIL link: 1 exchange (")
+    assert f"of 7 B out + {7 + 1 + 7 * 4 * n} B back at 115200 baud" in line and f"{60 * n} golden steps" in line
 
 
 def test_cli_sil_pil(kit, pty_target):
@@ -144,6 +149,22 @@ def test_cli_sil_pil(kit, pty_target):
     rep = json.loads(r.stdout)
     assert rep["target"] == "pil:host" and not rep["acceptance"]["hard_failure"]
     assert all(row["target_measurements"]["steps"] == row["steps"] for row in rep["rows"])
+    # before the run, one line: a STEP exchange per lockstep step, 40 B out (SOF, LEN, SEQ, TYPE, index,
+    # 8 x 4 bytes, CRC), 7 + 8 + 4 x the debug length back
+    steps = rep["rows"][0]["steps"]
+    line = r.stderr.strip()
+    assert len(line.splitlines()) == 1 and line.startswith(f"sil: PIL link: {2 * steps:,} exchanges ({steps:,} "
+                                                           f"steps x 2 controllers) of 40 B out + 43 B back")
+    assert f">= {pil.duration(2 * steps * 83 * 10 / 115200)} on the wire" in line and "shorten" not in line
+    # the table shows the target's cycle counts; a slow baud gets the hint (the pty ignores the rate)
+    r = run_cli("sil", "--firmware", kit[0], "--pil", pty_target.port, "--cases", "RL", "--controllers", "mpc_q32",
+                "--t-end", "0.11", "--baud", "300", "--no-progress")
+    assert "to shorten it: fewer --cases or --controllers, a shorter --t-end, a higher --baud" in r.stderr
+    _, found, after = r.stdout.partition("step cost measured on the target (pil:host")
+    cyc = after.splitlines()[1].split()
+    assert found and cyc[:2] == ["mpc_q32", "max"] and cyc[3:5] == ["ns", "mean"] and cyc[-2:] == [f"({steps:,}",
+                                                                                                   "steps)"]
+    assert int(cyc[2].replace(",", "")) >= float(cyc[5].replace(",", "")) > 0
     # a case whose plant differs needs regenerated MPC C, which the target does not have
     r = run_cli("sil", "--firmware", kit[0], "--pil", pty_target.port, "--cases", "S1", "--controllers", "mpc_q32",
                 "--t-end", "0.11", "--no-progress", check=False)
@@ -234,16 +255,19 @@ class FakeSerial:
 
     def __init__(self, answer):
         self.answer, self.rx, self.requests, self.timeout = answer, b"", [], None
+        self.written = self.consumed = 0
 
     def write(self, data: bytes) -> int:
         assert data[0] == P.PIL_SOF and len(data) == 7 + int.from_bytes(data[1:3], "little")
         seq, typ = data[3], data[4]
         self.requests.append((seq, typ, data[5:-2]))
         self.rx += self.answer(seq, typ)
+        self.written += len(data)
         return len(data)
 
     def read(self, n: int) -> bytes:
         out, self.rx = self.rx[:n], self.rx[n:]
+        self.consumed += len(out)
         return out
 
     def flush(self):
@@ -259,6 +283,16 @@ class FakeSerial:
 def _fake_link(answer):
     ser = FakeSerial(answer)
     return pil.PILLink(ser, "/dev/fake", {}, timeout=TIMEOUT), ser
+
+
+def test_step_bytes_are_the_bytes_on_the_wire():
+    """pil.step_bytes counts what a STEP exchange really writes and reads."""
+    import struct
+    reply = struct.pack("<BBIH", 0, 5, 1234, 7) + struct.pack("<7i", *range(7))
+    link, ser = _fake_link(lambda seq, typ: _reply_frame(seq, typ | P.PIL_REPLY, reply))
+    link.controllers = [{"name": "annmpc_mpc_q32", "debug_length": 7, "float": False}]
+    assert link.step(0, [0] * 8) == (5, 1234, list(range(7)))
+    assert (ser.written, ser.consumed) == pil.step_bytes(7)
 
 
 def test_reply_frame_is_pil_frame():
@@ -297,3 +331,20 @@ def test_too_many_stale_replies_are_an_error():
     link.seq = 41
     msg = _one_line_error(lambda: link.request(P.PIL_STEP, b"\x00", what="step"), "out of sequence", limit=TIMEOUT)
     assert "/dev/fake" in msg and "step, seq 42" in msg
+
+
+def test_apply_python_needs_the_host_build():
+    """--apply python writes the vector really applied into a controller's state: refused on any
+    target but the host for a controller that keeps one, allowed for the others."""
+    from types import SimpleNamespace
+
+    from annmpc.errors import ConfigError
+    from annmpc.verify.sil import check_apply
+    entries = {"annmpc_ann_f32": {"applied_field": "applied"}, "annmpc_mpc_f32": {}}
+    fw = SimpleNamespace(entry=entries.__getitem__)
+    for target in ("PIL", "cortex-m4"):
+        with pytest.raises(ConfigError, match=f"--apply python needs the host build: on the {target} target"):
+            check_apply(fw, ["annmpc_mpc_f32", "annmpc_ann_f32"], "python", target)
+        check_apply(fw, ["annmpc_mpc_f32"], "python", target)
+        check_apply(fw, ["annmpc_ann_f32"], "c", target)
+    check_apply(fw, ["annmpc_ann_f32"], "python", "host")

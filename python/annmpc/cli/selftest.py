@@ -42,6 +42,18 @@ def _print(rep: dict, out=sys.stdout) -> None:
           f"decisions equal and values within their float32 rounding bounds)", file=out)
 
 
+def _pil_estimate(m: dict, link, baud: int) -> str:
+    """The stderr line of the link time of --targets pil: one SELFTEST exchange (the target runs
+    the golden steps itself; its run comes on top)."""
+    from ..verify import pil
+    n = len(link.controllers)
+    golden = sum((m["porting_kit"]["selftest"]["controllers"].get(c["name"]) or {}).get("steps", 0)
+                 for c in link.controllers)
+    est = pil.link_estimate([(1, *pil.selftest_bytes(n))], baud)
+    return pil.estimate_line(est, f"SELFTEST: the target runs the {golden:,} golden steps of its {n} controllers "
+                                  f"itself", "a higher --baud (the target's rate too)")
+
+
 def cmd_selftest(a) -> int:
     from ..fileio import check_out_file, jsonable, write_json
     from ..verify import selftest
@@ -58,7 +70,9 @@ def cmd_selftest(a) -> int:
     try:
         if a.port:
             from ..verify.pil import PILLink
-            link = PILLink.open(a.port, selftest.kit(a.firmware)[0], baud=a.baud, timeout=a.pil_timeout)
+            m = selftest.kit(a.firmware)[0]
+            link = PILLink.open(a.port, m, baud=a.baud, timeout=a.pil_timeout)
+            print(f"selftest: {_pil_estimate(m, link, a.baud)}", file=sys.stderr)
         rep = selftest.run_selftest(a.firmware, targets, pil=link)
     except MeasureError as e:
         raise ConfigError(str(e)) from None

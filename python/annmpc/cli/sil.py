@@ -54,6 +54,16 @@ def print_table(report: dict, out=sys.stdout) -> None:
     for t in table:
         print(line(t), file=out)
     print(LEGEND, file=out)
+    measured = _measured(rows)
+    if measured:
+        print(f"step cost measured on the target ({report['target']}; its cycle hook, the hook's own cost "
+              f"subtracted), per controller over its cases:", file=out)
+        cells = [(_short(name), f"{hi:,}", f"{mean:,.1f}", f"{lo:,}", unit, f"{n:,}")
+                 for name, unit, lo, mean, hi, n in measured]
+        cw = [max(len(c[i]) for c in cells) for i in range(6)]
+        for c in cells:
+            print(f"  {c[0]:<{cw[0]}}  max {c[1]:>{cw[1]}} {c[4]}  mean {c[2]:>{cw[2]}} {c[4]}  "
+                  f"min {c[3]:>{cw[3]}} {c[4]}  ({c[5]:>{cw[5]}} steps)", file=out)
     a = report["acceptance"]
     print("", file=out)
     if a["float32_agree"] is not None:
@@ -92,6 +102,37 @@ def print_table(report: dict, out=sys.stdout) -> None:
           f"checks that the C computes what its Python reference does (float32 disagreements only at near ties, "
           f"fixed point bit-exact with its emulation); the THD lines compare control quality and do not set it",
           file=out)
+
+
+def _measured(rows) -> list:
+    """(controller, unit, min, mean, max, steps) of the target's cycle counts (``target_measurements``,
+    a PIL run), per controller over all its rows."""
+    by: dict = {}
+    for r in rows:
+        m = r.get("target_measurements")
+        if m and m.get("steps"):
+            by.setdefault(r["controller"], []).append(m)
+    out = []
+    for name, ms in by.items():
+        n = sum(m["steps"] for m in ms)
+        out.append((name, ms[0]["unit"], min(m["min"] for m in ms), sum(m["mean"] * m["steps"] for m in ms) / n,
+                    max(m["max"] for m in ms), n))
+    return out
+
+
+def _pil_estimate(cases: list, names: list, link, a, by_loads: bool) -> str:
+    """The stderr line of a --pil run's link time: a STEP exchange per plant step of each
+    controller's lockstep (and of its closed loop with --apply python), the run lengths of
+    sil.total_steps; resets and the handshake left out (a lower bound)."""
+    from ..physics.simulate import n_samples
+    from ..verify import pil, sil
+    steps = sum(n_samples(c.params, sil.run_length(c, a.t_end, a.thd_windows)[0]) for c in cases)
+    steps *= 1 if a.apply == "c" else 2
+    loads = [(steps, *pil.step_bytes(link.controllers[link.index(n)]["debug_length"])) for n in names]
+    hint = (f"fewer {'--loads' if by_loads else '--cases'} or --controllers, a shorter --t-end, a higher --baud "
+            "(the target's rate too)")
+    detail = f"{steps:,} steps x {len(names)} controller{'s' if len(names) != 1 else ''}"
+    return pil.estimate_line(pil.link_estimate(loads, a.baud), detail, hint)
 
 
 LEGEND = ("  C src: fw = the firmware's own C, regen = its FS-MPC regenerated for this case's plant (the C "
@@ -146,7 +187,8 @@ def cmd_sil(a) -> int:
     hardware = (fw.manifest.get("model") or {}).get("profile") == "hardware"
     if a.cases is not None and a.loads is not None:
         raise UsageError("--cases and --loads exclude each other")
-    if a.loads is not None or (hardware and a.cases is None):
+    by_loads = a.loads is not None or (hardware and a.cases is None)
+    if by_loads:
         from ..verify.cases import envelope_loads, parse_loads
         text = a.loads
         if text is None:
@@ -166,7 +208,9 @@ def cmd_sil(a) -> int:
                             realism=realism)
     link = None
     if a.pil:                                   # the link opens (or fails in one line) before any note
-        from ..verify.pil import PILBackend, PILLink
+        from ..verify.pil import PILBackend, PILLink, check_firmware_c
+        check_firmware_c(fw, cases, names, a.model_L, a.model_C)
+        sil.check_apply(fw, names, a.apply, "PIL")              # run_sil's check, before the link opens
         link = PILLink.open(a.pil, fw.manifest, baud=a.baud, timeout=a.pil_timeout)
         backend = PILBackend(link, fw)
     elif a.target == "cortex-m4":
@@ -177,6 +221,12 @@ def cmd_sil(a) -> int:
     if a.delay is None and delay:
         print("sil: --delay on: the network was trained for a DSP that applies each decision one period "
               "late (--no-delay to refuse)", file=sys.stderr)
+    if link is not None:
+        try:
+            print(f"sil: {_pil_estimate(cases, names, link, a, by_loads)}", file=sys.stderr)
+        except BaseException:
+            link.close()
+            raise
     bar, cb = _progress(total, a.no_progress)
     try:
         report = sil.run_sil(fw, cases, names, t_end=a.t_end, apply=a.apply, realism=realism,
@@ -199,7 +249,8 @@ def cmd_sil(a) -> int:
             row = next(r for r in report["rows"] if r["controller"] == name and r["case"] == case)
             title = (f"SIL {_short(name)} | {case}: {row['load']} | THD C {row['thd_c']:.3f} %, "
                      f"Python {row['thd_python']:.3f} % ({row['thd_windows']} windows; dotted: Python v_ca)")
-            waveforms(sim_c, path, title=title, overlay=sim_py, overlay_label=f"Python {row['python_reference']} v_ca")
+            waveforms(sim_c, path, title=title, overlay=sim_py, overlay_label=f"Python {row['python_reference']} v_ca",
+                      thd_start=report["thd_start_s"])
             plots.append(str(path))
         report["plots"] = plots
     if a.json:

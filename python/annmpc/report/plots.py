@@ -54,7 +54,7 @@ def waveforms(res, path, *, cycles: float = 2.0, title: str = "", overlay=None, 
     axes[0].set_ylabel("output voltage [V]")
     axes[1].set_ylabel("output current [A]")
     axes[2].set_ylabel("filter current [A]")
-    axes[2].set_xlabel("t [ms]" + (f" (the THD window: {cycles:g} cycles from {thd_start * 1e3:g} ms)"
+    axes[2].set_xlabel("t [ms]" + (f" ({cycles:g} cycles from {thd_start * 1e3:g} ms, where the THD window starts)"
                                    if thd_start is not None else f" (the last {cycles:g} cycles)"))
     for ax in axes:
         ax.grid(True, alpha=0.3)

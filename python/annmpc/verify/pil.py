@@ -9,6 +9,7 @@ sha256 is not the manifest's, a port that cannot be opened or that closes.
 """
 from __future__ import annotations
 
+import math
 import struct
 import time
 from pathlib import Path
@@ -21,14 +22,81 @@ from .toolchain import host_cc, run_tool
 STALE_LIMIT = 4                 # stale frames (an earlier request's) skipped before giving up
 GARBAGE_LIMIT = 4096            # bytes before a SOF skipped before giving up
 
+# the frame: SOF | LEN (u16) SEQ TYPE | payload | CRC (u16); a STEP carries 4-byte values (float32 or int32)
+HEAD = struct.Struct("<HBB")                # LEN, SEQ, TYPE (the CRC runs over them and the payload)
+CRC = struct.Struct("<H")
+STEP_REPLY = struct.Struct("<BBIH")         # index, decision, cycles, number of debug values
+N_INPUTS = 8
+VALUE_BYTES = 4
+BITS_PER_BYTE = 10                          # 8N1 on the wire: start bit, 8 data bits, stop bit
+LONG_LINK_S = 600.0                         # an estimate above this gets a hint how to shorten the run
+
 
 class PILError(ConfigError):
     """A PIL link failure (reported as one line)."""
 
 
 def frame(seq: int, typ: int, payload: bytes = b"") -> bytes:
-    body = struct.pack("<HBB", len(payload), seq & 0xFF, typ) + payload
-    return bytes([P.PIL_SOF]) + body + struct.pack("<H", P.crc16(body))
+    body = HEAD.pack(len(payload), seq & 0xFF, typ) + payload
+    return bytes([P.PIL_SOF]) + body + CRC.pack(P.crc16(body))
+
+
+def frame_bytes(payload: int) -> int:
+    """Bytes on the wire of a frame with ``payload`` bytes of payload."""
+    return 1 + HEAD.size + payload + CRC.size
+
+
+def step_bytes(debug_length: int) -> tuple:
+    """(request, reply) bytes of one STEP: index + the inputs; the reply's head + the debug values."""
+    return frame_bytes(1 + VALUE_BYTES * N_INPUTS), frame_bytes(STEP_REPLY.size + VALUE_BYTES * debug_length)
+
+
+def selftest_bytes(n_controllers: int) -> tuple:
+    """(request, reply) bytes of the SELFTEST exchange: a count and every annmpc_selftest_result."""
+    return frame_bytes(0), frame_bytes(1 + _result_row().size * n_controllers)
+
+
+def _result_row() -> struct.Struct:
+    from .selftest import RESULT_FIELDS
+    return struct.Struct(f"<{len(RESULT_FIELDS)}I")
+
+
+def link_estimate(loads, baud: int) -> dict:
+    """The wire time of ``loads`` [(exchanges, request bytes, reply bytes), ...] at ``baud`` 8N1:
+    a lower bound of the link time (the target's turnaround per exchange comes on top)."""
+    loads = [tuple(map(int, x)) for x in loads if x[0] > 0]
+    nbytes = sum(n * (out + back) for n, out, back in loads)
+    return {"exchanges": sum(n for n, _, _ in loads), "request_bytes": sorted({o for _, o, _ in loads}),
+            "reply_bytes": sorted({b for _, _, b in loads}), "baud": int(baud), "bytes": nbytes,
+            "seconds": nbytes * BITS_PER_BYTE / baud}
+
+
+def duration(s: float) -> str:
+    """'13 ms', '4.2 s', '17 min 25 s', '2 h 14 min', '3 d 5 h': rounded down (for a lower bound)."""
+    if s < 1:
+        return f"{math.floor(s * 1000)} ms"
+    if s < 10:
+        return f"{math.floor(s * 10) / 10:.1f} s"
+    t = int(s)
+    if t < 3600:
+        return f"{t // 60} min {t % 60} s" if t >= 60 else f"{t} s"
+    if t < 86400:
+        return f"{t // 3600} h {t % 3600 // 60} min"
+    return f"{t // 86400} d {t % 86400 // 3600} h"
+
+
+def estimate_line(est: dict, detail: str, hint: str) -> str:
+    """One line for stderr: the exchanges, their bytes, the baud and the wire time; ``hint`` (how to
+    shorten the run) when it exceeds LONG_LINK_S."""
+    span = lambda v: f"{v[0]}-{v[-1]}" if len(v) > 1 else str(v[0] if v else 0)
+    n = est["exchanges"]
+    line = (f"PIL link: {n:,} exchange{'s' if n != 1 else ''} ({detail}) of {span(est['request_bytes'])} B out "
+            f"+ {span(est['reply_bytes'])} B back at {est['baud']} baud ({BITS_PER_BYTE} bits a byte, 8N1): "
+            f">= {duration(est['seconds'])} on the wire, a lower bound (the target's turnaround per exchange "
+            f"comes on top)")
+    if est["seconds"] > LONG_LINK_S and hint:
+        line += f"; to shorten it: {hint}"
+    return line
 
 
 class PILLink:
@@ -101,10 +169,10 @@ class PILLink:
             if skipped > GARBAGE_LIMIT:
                 raise PILError(f"the PIL target on {self.port} sends no frames ({what}): {skipped} bytes without a "
                                f"start byte (wrong baud rate or not an annmpc PIL target?)")
-        head = self._read(4, deadline, what)
-        n, seq, typ = struct.unpack("<HBB", head)
-        body = self._read(n + 2, deadline, what)
-        payload, (crc,) = body[:n], struct.unpack("<H", body[n:])
+        head = self._read(HEAD.size, deadline, what)
+        n, seq, typ = HEAD.unpack(head)
+        body = self._read(n + CRC.size, deadline, what)
+        payload, (crc,) = body[:n], CRC.unpack(body[n:])
         if P.crc16(head + payload) != crc:
             raise PILError(f"corrupted frame from the PIL target on {self.port} ({what}): CRC mismatch")
         return seq, typ, payload
@@ -166,11 +234,12 @@ class PILLink:
     def step(self, index: int, raw) -> tuple:
         """(decision, cycles, debug values) of one step on the target."""
         c = self.controllers[index]
-        ins = struct.pack("<8f" if c["float"] else "<8i", *raw)
+        t = "f" if c["float"] else "i"
+        ins = struct.pack(f"<{N_INPUTS}{t}", *raw)
         b = self.request(P.PIL_STEP, bytes([index]) + ins, what="step")
         try:
-            _i, u, cycles, n = struct.unpack_from("<BBIH", b, 0)
-            vals = list(struct.unpack_from(f"<{n}{'f' if c['float'] else 'i'}", b, 8))
+            _i, u, cycles, n = STEP_REPLY.unpack_from(b, 0)
+            vals = list(struct.unpack_from(f"<{n}{t}", b, STEP_REPLY.size))
         except struct.error:
             raise PILError(f"malformed step reply from the PIL target on {self.port}") from None
         return u, cycles, vals
@@ -183,10 +252,10 @@ class PILLink:
             b = self.request(P.PIL_SELFTEST, what="self-test")
         finally:
             self.timeout = old
-        n = b[0]
+        n, res = b[0], _result_row()
         rows = []
         for i in range(n):
-            raw = dict(zip(RESULT_FIELDS, struct.unpack_from("<7I", b, 1 + 28 * i)))
+            raw = dict(zip(RESULT_FIELDS, res.unpack_from(b, 1 + res.size * i)))
             rows.append(row(manifest, self.controllers[i]["name"], self.target, raw,
                             P.CYCLE_UNITS.get(raw["unit"], "?")))
         return rows, {"port": self.port, "target": self.target, "unit": self.unit}
@@ -239,9 +308,23 @@ class PILBackend:
 
     def __call__(self, built, name: str) -> PILController:
         if Path(built.directory).resolve() != Path(self.fw.dir).resolve():
-            raise PILError(f"{name}: this case's plant needs MPC C regenerated for it, which the target does not "
-                           f"run; choose a case with the firmware's plant (e.g. RL) or regenerate the firmware")
+            raise PILError(_needs_regenerated(name))
         return PILController(self.link, built.entry(name))
+
+
+def _needs_regenerated(what: str) -> str:
+    return (f"{what}: this case's plant needs MPC C regenerated for it, which the target does not run; choose a "
+            f"case with the firmware's plant (e.g. RL) or regenerate the firmware")
+
+
+def check_firmware_c(fw, cases, names, model_L=None, model_C=None) -> None:
+    """Refuse before any run (and before the link opens) a case whose plant needs the MPC C
+    regenerated, which the target does not run."""
+    from .firmware import case_params
+    mpc = [n for n in names if fw.entry(n)["kind"] == "fsmpc"]
+    for case in cases if mpc else ():
+        if fw.mpc_build(case_params(fw, case, "fsmpc"), model_L, model_C)[2] != "firmware":
+            raise PILError(_needs_regenerated(f"{mpc[0]} on case {case.name}"))
 
 
 def build_host_target(directory, exe, cc: str | None = None) -> Path:

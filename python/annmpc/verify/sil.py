@@ -82,6 +82,14 @@ def check_run(fw: Firmware, cases: list, controllers: list, realism: Realism, *,
     return plan
 
 
+def check_apply(fw: Firmware, controllers: list, apply: str, target: str) -> None:
+    """--apply python tells a controller's state the vector really applied, which only the host
+    build can be told: refused for a controller with such a state on any other target."""
+    if apply != "c" and target != "host" and any(fw.entry(n).get("applied_field") for n in controllers):
+        raise ConfigError(f"--apply {apply} needs the host build: on the {target} target the controller's state "
+                          "cannot be told the vector that was really applied (use --apply c)")
+
+
 def run_sil(fw: Firmware, cases: list, controllers: list, *, t_end: float | None = None, apply: str = "c",
             realism: Realism = Realism(), thd_windows: int | None = None, thd_start: float = 0.07,
             progress=None, keep_sims: bool = False, backend=None) -> dict:
@@ -107,9 +115,7 @@ def run_sil(fw: Firmware, cases: list, controllers: list, *, t_end: float | None
     rows, sims = [], {}
     L_, C_ = realism.model_L, realism.model_C
     target = getattr(backend, "target", "host")
-    if apply != "c" and target != "host" and any(fw.entry(n).get("applied_field") for n in controllers):
-        raise ConfigError(f"--apply {apply} needs the host build: on the {target} target the controller's state "
-                          "cannot be told the vector that was really applied (use --apply c)")
+    check_apply(fw, controllers, apply, target)
 
     def tick(k, N):
         if progress is not None and (k % 256 == 255 or k == N - 1):
