@@ -24,3 +24,14 @@ def run_cli(*args, check=True, timeout=600):
     if check and p.returncode != 0:
         raise AssertionError(f"{cmd} failed ({p.returncode}):\n{p.stderr}")
     return p
+
+
+def one_line_error(p, *needles):
+    """A finished run_cli that failed as bad input must: exit status 2, one stderr line, no
+    traceback, naming each of ``needles``; returns the line."""
+    assert p.returncode == 2, (p.returncode, p.stderr)
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    for n in needles:
+        assert n in lines[0], lines[0]
+    return lines[0]

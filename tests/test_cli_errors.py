@@ -7,15 +7,10 @@ import pytest
 
 from annmpc.errors import ConfigError
 from annmpc.physics.params import SystemParams
-from conftest import ROOT, run_cli
+from conftest import ROOT, one_line_error, run_cli
 
 
-def _one_line_error(p, *needles):
-    assert p.returncode == 2, (p.returncode, p.stderr)
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
-    for n in needles:
-        assert n in lines[0], lines[0]
+_one_line_error = one_line_error
 
 
 def test_firmware_refuses_an_unphysical_sampling_period(tmp_path):

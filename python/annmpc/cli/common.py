@@ -165,8 +165,9 @@ def add_plant_args(p: argparse.ArgumentParser, *, with_case: bool = True, with_l
     g = p.add_argument_group("operating point (SI units; SI prefixes and the unit accepted: 25u, 25us, 2.5m, 3k)")
     hide = (lambda text: text) if with_load else (lambda text: argparse.SUPPRESS)
     if with_case:
-        g.add_argument("--case", help="start from a named case: S1..S50 (Table III) or T1..T70 (training); "
-                                      "explicit options below override its values")
+        from ..verify.cases import CASE_NAMES
+        g.add_argument("--case", help=f"start from a named case: {CASE_NAMES}; explicit options below "
+                                      "override its values")
     g.add_argument("--Ts", type=_field("Ts"), help="sampling period [s] (default 30u)")
     g.add_argument("--L", type=_field("L"), help="filter inductance [H] (default 2m)")
     g.add_argument("--C", type=_field("C"), help="filter capacitance [F] (default 40u)")
@@ -192,18 +193,34 @@ def add_plant_args(p: argparse.ArgumentParser, *, with_case: bool = True, with_l
                    help=hide(f"rectifier AC-side series inductance [H] (default {RECT_LS_DEFAULT:g})"))
 
 
-def plant_from_args(a, *, default_rotation: str | None = None):
-    """(SystemParams, load, case name or None) from parsed arguments."""
-    from ..physics.conditions import get_condition
-    base = SystemParams()
+def get_case(name: str):
+    """The Condition a --case names (S1..S50, T1..T70, RL); a one-line error listing them."""
+    from ..verify.cases import get_case as resolve
+    try:
+        return resolve(name)
+    except ConfigError as e:
+        raise UsageError(f"--case {name}: {e}") from None
+
+
+def plant_overrides(a) -> dict:
+    """The SystemParams fields given explicitly on the command line (--Ts ... --rotation)."""
+    return {k: v for k, v in (("Ts", a.Ts), ("L", a.L), ("C", a.C), ("Vdc", a.Vdc), ("Vref", a.vref),
+                              ("f", a.f), ("R_f", a.R_f), ("rotation", a.rotation)) if v is not None}
+
+
+def plant_from_args(a, *, default_rotation: str | None = None, defaults: dict | None = None):
+    """(SystemParams, load, case name or None, the case's t_end or None) from parsed arguments.
+    ``defaults``: SystemParams fields to start from instead of SystemParams()'s own when no
+    --case is given (a network's declared plant); explicit options override either."""
     load = None
     case = None
     t_end = None
     if getattr(a, "case", None):
-        c = get_condition(a.case)
+        c = get_case(a.case)
         base, load, case, t_end = c.params, c.load, c.name, c.t_end
-    over = {k: v for k, v in (("Ts", a.Ts), ("L", a.L), ("C", a.C), ("Vdc", a.Vdc), ("Vref", a.vref),
-                              ("f", a.f), ("R_f", a.R_f), ("rotation", a.rotation)) if v is not None}
+    else:
+        base = SystemParams(**{**SystemParams().to_dict(), **(defaults or {})})
+    over = plant_overrides(a)
     if "rotation" not in over and default_rotation:
         over["rotation"] = default_rotation
     elif default_rotation and over["rotation"] != default_rotation:
@@ -238,9 +255,40 @@ def plant_from_args(a, *, default_rotation: str | None = None):
 
 
 def add_firmware_arg(p, what: str = "generated firmware folder", **kw) -> None:
-    """``--firmware DIR`` (default DEFAULT_FIRMWARE), for the commands that read a generated folder."""
-    p.add_argument("--firmware", default=kw.pop("default", str(DEFAULT_FIRMWARE)), metavar="DIR",
-                   help=f"{what} (default {DEFAULT_FIRMWARE})", **kw)
+    """``--firmware DIR`` (default DEFAULT_FIRMWARE; ``default=None``: no default, --help says none),
+    for the commands that read a generated folder."""
+    default = kw.pop("default", str(DEFAULT_FIRMWARE))
+    p.add_argument("--firmware", default=default, metavar="DIR",
+                   help=what if default is None else f"{what} (default {DEFAULT_FIRMWARE})", **kw)
+
+
+def firmware_model(folder, flag: str = "--firmware") -> Path:
+    """The network a generated firmware folder carries (its model.json, as `sil` and `budget`
+    read it: verify.firmware.folder_model_file), checked against the sha256 its manifest records;
+    only manifest.json and the network are read (a folder whose C was edited for a port still
+    gives its network)."""
+    from ..fileio import MANIFEST_SCHEMA, regenerate_hint
+    from ..verify.firmware import check_model_file, folder_model_file
+    d = Path(folder)
+    man = d / "manifest.json"
+    if d.exists() and not d.is_dir():
+        raise UsageError(f"{flag} {d} is a file: it takes the folder `annmpc firmware` wrote")
+    try:
+        m = json.loads(man.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise UsageError(f"{flag} {d}: no generated firmware there (no manifest.json): run {regenerate_hint(d)} "
+                         "first") from None
+    except (OSError, ValueError) as e:
+        raise UsageError(f"{flag} {d}: cannot read {man} ({getattr(e, 'strerror', None) or e}): regenerate with "
+                         f"{regenerate_hint(d)}") from None
+    if not isinstance(m, dict) or m.get("schema") != MANIFEST_SCHEMA:
+        raise UsageError(f"{flag} {d}: {man} is not the manifest of an annmpc firmware folder")
+    try:
+        path = folder_model_file(d, m)
+        check_model_file(path, d, m)
+    except ConfigError as e:
+        raise UsageError(f"{flag} {d}: {e}") from None
+    return path
 
 
 def add_mpc_args(p: argparse.ArgumentParser) -> None:

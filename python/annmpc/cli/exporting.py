@@ -4,18 +4,22 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .common import UsageError, comma_list, print_json
+from .common import UsageError, add_firmware_arg, comma_list, firmware_model, print_json
 
 
 def cmd_export(a) -> int:
     from ..codegen import onnx_export as ox
     from ..control.ann import load_model_file
     from ..fileio import check_out_file, write_bytes
-    check_out_file(a.onnx, "--onnx", suffix=".onnx", inputs=[("--model", a.model)])
+    if bool(a.model) == bool(a.firmware):
+        raise UsageError("export takes the network from --model model.json or --firmware DIR (a folder annmpc "
+                         "firmware wrote): " + ("not both" if a.model else "give one"))
+    flag, mpath = ("--model", Path(a.model)) if a.model else ("--firmware", firmware_model(a.firmware))
+    check_out_file(a.onnx, "--onnx", suffix=".onnx", inputs=[(flag, mpath)])
     outputs = ox.resolve_outputs(comma_list(a.outputs))
-    mpath = Path(a.model)
     if mpath.is_dir():
-        raise UsageError(f"--model {mpath} is a directory: it takes a model.json file")
+        fw = " (a firmware folder: --firmware DIR)" if (mpath / "manifest.json").is_file() else ""
+        raise UsageError(f"--model {mpath} is a directory: it takes a model.json file{fw}")
     if not mpath.is_file():
         raise UsageError(f"model {mpath} not found")
     ox.require_onnx()                              # the missing-package error before any work
@@ -54,7 +58,9 @@ def register(sub) -> None:
                                    "classes are recorded in metadata_props. Needs the onnx package "
                                    "(pip install 'annmpc[onnx]').")
     p.add_argument("--onnx", type=Path, required=True, metavar="FILE.onnx", help="the ONNX file to write")
-    p.add_argument("--model", required=True, metavar="model.json", help="the model to export")
+    p.add_argument("--model", metavar="model.json", help="the model to export (or --firmware)")
+    add_firmware_arg(p, "a folder annmpc firmware wrote: export the network it carries (DIR/model.json, checked "
+                        "against its manifest)", default=None)
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32",
                    help="tensor type of the graph (default float32; float64 to check the float64 reference)")
     p.add_argument("--outputs", default="logits,decision",

@@ -4,17 +4,21 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 
 from ..fileio import jsonable
 from ..physics.loads import describe_load, load_to_dict
 from .common import (
     UsageError,
+    add_firmware_arg,
     add_mpc_args,
     add_plant_args,
+    firmware_model,
     int_in,
     mpc_options_from_args,
     plant_from_args,
+    plant_overrides,
     print_json,
     si_value,
 )
@@ -27,11 +31,15 @@ def cmd_simulate(a) -> int:
         check_out_file(a.save, "--save", suffix=".npz")
     if a.plot:
         check_plot(a.plot)
-    controller, default_rotation, ctrl_info = _make_controller(a)
-    params, load, case, case_t_end = plant_from_args(a, default_rotation=default_rotation)
-    if hasattr(controller, "model"):
-        from ..control.ann import check_use
-        check_use(controller.model, params, computation_delay=a.computation_delay, where=str(a.model))
+    controller, default_rotation, ctrl_info, model, where = _make_controller(a)
+    taken = _from_model(a, model, where)
+    delay = taken.get("computation_delay", bool(a.computation_delay))
+    plant = {k: v for k, v in taken.items() if k != "computation_delay"}
+    params, load, case, case_t_end = plant_from_args(a, default_rotation=default_rotation, defaults=plant)
+    if model is not None:
+        _check_use(a, model, params, delay, where, case, load)
+    if taken and not a.json:
+        print(_taken_text(taken, model, where), file=sys.stderr)
     t_end = a.t_end if a.t_end is not None else (case_t_end if case_t_end and case_t_end >= 0.11 else 0.14)
     if not (math.isfinite(t_end) and 0 < t_end <= 10.0):
         raise UsageError(f"--t-end must be in (0, 10] s, got {t_end:g}")
@@ -40,12 +48,12 @@ def cmd_simulate(a) -> int:
                          f"({a.thd_start:g} s + 2 cycles = {a.thd_start + 2 / params.f:g} s)")
     controller = controller(params) if callable(controller) and not hasattr(controller, "step") else controller
     t0 = time.perf_counter()
-    res = sim.run(params, load, controller, t_end, computation_delay=a.computation_delay, n_sub=a.n_sub,
+    res = sim.run(params, load, controller, t_end, computation_delay=delay, n_sub=a.n_sub,
                   progress=_progress_bar(sim.n_samples(params, t_end), a.json))
     wall = time.perf_counter() - t0
     out = sim.summary(res, thd_start=a.thd_start)
     out.update({"controller": ctrl_info, "case": case, "params": params.to_dict(), "load": load_to_dict(load),
-                "t_end_s": t_end, "computation_delay": a.computation_delay, "samples": int(len(res.t)),
+                "t_end_s": t_end, "computation_delay": delay, "from_model": taken, "samples": int(len(res.t)),
                 "wall_s": wall})
     if a.save:
         _save_npz(a.save, res, out)
@@ -54,7 +62,7 @@ def cmd_simulate(a) -> int:
         title = (f"{ctrl_info['name']} | {case + ': ' if case else ''}{describe_load(load)} | Ts={params.Ts * 1e6:g} us, "
                  f"L={params.L * 1e3:g} mH, C={params.C * 1e6:g} uF, Vdc={params.Vdc:g} V, "
                  f"THD={out['thd_percent']:.2f} %")
-        waveforms(res, a.plot, title=title)
+        waveforms(res, a.plot, title=title, thd_start=a.thd_start)     # the window the THD is computed on
     if a.json:
         print_json(out)
     else:
@@ -72,18 +80,93 @@ def cmd_simulate(a) -> int:
 
 
 def _make_controller(a):
-    """(controller or factory(params), default rotation, info dict)."""
-    if a.controller == "mpc":
-        if a.model:
-            raise UsageError("--model applies to --controller ann only")
+    """(controller or factory(params), default rotation, info dict, the network or None, where it
+    came from). --model or --firmware DIR (its DIR/model.json) choose the ANN controller."""
+    if a.model and a.firmware:
+        raise UsageError(f"--model and --firmware exclude each other (--firmware {a.firmware} runs the network "
+                         "it carries, its model.json)")
+    if a.controller == "mpc" or (a.controller is None and not (a.model or a.firmware)):
+        if a.model or a.firmware:
+            raise UsageError(f"{'--model' if a.model else '--firmware'} applies to --controller ann only")
         from ..control.mpc import FSMPC
         opts = mpc_options_from_args(a)
-        return (lambda params: FSMPC(params, opts)), None, {"name": "mpc", **opts.to_dict()}
-    if not a.model:
-        raise UsageError("--controller ann needs --model model.json (see annmpc train)")
+        return (lambda params: FSMPC(params, opts)), None, {"name": "mpc", **opts.to_dict()}, None, None
+    if not (a.model or a.firmware):
+        raise UsageError("--controller ann needs --model model.json (see annmpc train) or --firmware DIR "
+                         "(a folder annmpc firmware wrote)")
     from ..control.ann import ANNController, load_model
-    model = load_model(a.model)
-    return ANNController(model), model.rotation, {"name": "ann", "model": str(a.model), "hidden": model.hidden}
+    path = firmware_model(a.firmware) if a.firmware else a.model
+    model = load_model(path)
+    info = {"name": "ann", "model": str(path), "hidden": model.hidden, "profile": model.profile}
+    if a.firmware:
+        info["firmware"] = str(a.firmware)
+    return ANNController(model), model.rotation, info, model, str(path)
+
+
+# SystemParams fields a network's declared plant gives a run (its rotation comes from the model's own
+# ``rotation``, as for any network)
+_PLANT_FIELDS = ("Ts", "L", "C", "Vdc", "Vref", "f", "R_f")
+
+
+def _from_model(a, model, where) -> dict:
+    """What the network gives the run where the command line does not: its declared plant's
+    fields (without --case, which names a plant of its own) and whether decisions are applied one
+    period late (``computation_delay``). An explicit option that contradicts the network is refused
+    here, naming that option, before the plant it makes is checked."""
+    if model is None:
+        return {}
+    from types import SimpleNamespace
+
+    from ..control.ann import check_use
+    from ..physics.params import SystemParams
+    out = {}
+    if model.plant and not a.case:
+        given = plant_overrides(a)
+        declared = {k: model.plant[k] for k in _PLANT_FIELDS
+                    if isinstance(model.plant.get(k), (int, float)) and not isinstance(model.plant.get(k), bool)}
+        # the values the run will have, unchecked: the network's refusal names the option that
+        # contradicts it rather than a consequence (say --Vdc 250: the rated Vref above 2/3 Vdc)
+        check_use(model, SimpleNamespace(**{**SystemParams().to_dict(), **declared, **given}), where=where)
+        out = {k: float(v) for k, v in declared.items() if k not in given}
+    if a.computation_delay is None and model.computation_delay:
+        out["computation_delay"] = True
+    return out
+
+
+def _check_use(a, model, params, delay, where, case, load) -> None:
+    """control.ann.check_use; a --case on another plant than the network's is told how to run its
+    load on the network's plant."""
+    from ..control.ann import PLANT_KEYS, check_use, plant_mismatch
+    from ..physics.units import fmt_si
+    key = plant_mismatch(model.plant, params) if (case and model.plant) else None
+    if key is not None and key not in plant_overrides(a):
+        unit = dict(PLANT_KEYS)[key]
+        raise UsageError(f"{where}: the network was trained for {key} = {fmt_si(float(model.plant[key]), unit)}, "
+                         f"--case {case} is at {fmt_si(float(getattr(params, key)), unit)}: for its load on the "
+                         f"network's plant give {_load_options(load)} instead of --case")
+    check_use(model, params, computation_delay=delay, where=where)
+
+
+def _load_options(load) -> str:
+    """The options that choose ``load`` ('--load rl --R 100 --L-load 10m')."""
+    from ..physics.units import fmt_si
+    flags = {"R": "--R", "L_load": "--L-load", "R_nl": "--R-nl", "C_nl": "--C-nl", "R_s": "--R-s", "L_s": "--L-s"}
+    d = load_to_dict(load)
+    out = [f"--load {load.kind}"]
+    for k, flag in flags.items():
+        if isinstance(d.get(k), (int, float)):
+            out.append(f"{flag} {fmt_si(float(d[k])).replace(' ', '')}")
+    return " ".join(out)
+
+
+def _taken_text(taken: dict, model, where) -> str:
+    from ..physics.params import RANGES
+    from ..physics.units import fmt_si
+    items = [f"{k} = {fmt_si(v, RANGES[k][3])}" + (" (rated)" if k == "Vref" else "") for k, v in taken.items()
+             if k in _PLANT_FIELDS and not (k == "R_f" and v == 0)]
+    if taken.get("computation_delay"):
+        items.append("--computation-delay")
+    return f"simulate: as the {model.profile} network {where} was trained: {', '.join(items)}"
 
 
 def _save_npz(path, res, summary_dict) -> None:
@@ -148,12 +231,19 @@ def register(sub) -> None:
     s = sub.add_parser("simulate", help="closed-loop simulation of one operating point",
                        description="Closed-loop simulation of the inverter, LC filter and load under FS-MPC or "
                                    "the ANN controller; prints THD, total distortion, settling time.")
-    s.add_argument("--controller", choices=("mpc", "ann"), default="mpc", help="controller (default mpc)")
-    s.add_argument("--model", help="model.json for --controller ann")
+    s.add_argument("--controller", choices=("mpc", "ann"),
+                   help="controller (default mpc; ann with --model or --firmware)")
+    s.add_argument("--model", metavar="model.json",
+                   help="the network for --controller ann; a network that declares its plant (the hardware "
+                        "profile) gives the run its Ts, L, C, Vdc, rated Vref and f (unless --case names a plant) "
+                        "and --computation-delay, where no option gives them (one that contradicts it is refused)")
+    add_firmware_arg(s, "a folder annmpc firmware wrote: run the network it carries (DIR/model.json), as "
+                        "--model DIR/model.json would", default=None)
     add_plant_args(s)
     add_mpc_args(s)
-    s.add_argument("--computation-delay", action="store_true",
-                   help="apply each decision one period late, as a DSP does (pair with --delay-comp)")
+    s.add_argument("--computation-delay", action="store_true", default=None,
+                   help="apply each decision one period late, as a DSP does (pair with --delay-comp; default: "
+                        "as the --model network was trained, else off)")
     s.add_argument("--t-end", type=si_value("s"), help="simulated time [s] (default 0.14)")
     s.add_argument("--thd-start", type=si_value("s", lo=0.0, hi=10.0, lo_open=False), default=0.07,
                    help="start of the 2-cycle THD window [s] (default 0.07)")

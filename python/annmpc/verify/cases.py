@@ -15,20 +15,27 @@ def rl_case() -> Condition:
     return Condition("RL", SystemParams(), RL(100.0, 10e-3), 0.14)
 
 
+# the names a case may have (get_case, parse_cases; `simulate --case`, `sil --cases`)
+CASE_NAMES = "S1..S50 (Table III), T1..T70 (training) or RL (100 ohm + 10 mH on the Table II plant)"
+
+
 def get_case(name: str) -> Condition:
     if name.strip().upper() == "RL":
         return rl_case()
-    return get_condition(name)
+    try:
+        return get_condition(name)
+    except ConfigError:
+        raise ConfigError(f"unknown case {name!r}: expected {CASE_NAMES}") from None
 
 
 def parse_cases(text: str) -> list:
     """'S1,S20,RL' or ranges 'S1-S10' (conditions.parse_case_list, plus the RL case)."""
     out = []
     for item in (s.strip() for s in str(text).split(",")):
-        if item.upper() == "RL":
-            out.append(rl_case())
-        elif item:
+        if "-" in item or item.lower() == "all":          # a range of S or T cases
             out.extend(get_condition(n) for n in parse_case_list(item))
+        elif item:
+            out.append(get_case(item))
     if not out:
         raise ConfigError("no cases given")
     return out

@@ -29,6 +29,30 @@ def _json_rt(o):
     return json.loads(json.dumps(o))
 
 
+def folder_model_file(directory, manifest: dict) -> Path:
+    """The network a generated folder was made from: its own copy (model.json) first, else the
+    path its manifest names (folders generated before they carried their network)."""
+    d = Path(directory)
+    rec = manifest.get("model_file")
+    if not rec:
+        raise ConfigError(f"{d}/manifest.json does not name its model: pass --model model.json")
+    p = Path(rec)
+    for cand in (d / p, p, d.parent.parent / p):            # the folder's own copy first
+        if cand.is_file():
+            return cand
+    raise ConfigError(f"the model {rec} named by {d}/manifest.json is missing: pass --model "
+                      f"or regenerate with {regenerate_hint(d)}")
+
+
+def check_model_file(path, directory, manifest: dict) -> None:
+    """A one-line error unless ``path`` is the network (sha256) the folder's manifest records."""
+    model = manifest.get("model") if isinstance(manifest.get("model"), dict) else {}
+    want = model.get("sha256")
+    if want and hashlib.sha256(Path(path).read_bytes()).hexdigest() != want:
+        raise ConfigError(f"{path} is not the model {directory} was generated from (sha256 differs): "
+                          f"regenerate with {regenerate_hint(directory)} or pass the right --model")
+
+
 class Firmware:
     """A generated firmware folder (manifest + built controllers) and what rebuilds its Python
     references: the model it was generated from and the generator options."""
@@ -59,24 +83,13 @@ class Firmware:
             if not self._model_path.is_file():
                 raise ConfigError(f"model {self._model_path} not found")
             return self._model_path
-        rec = self.manifest.get("model_file")
-        if not rec:
-            raise ConfigError(f"{self.dir}/manifest.json does not name its model: pass --model model.json")
-        p = Path(rec)
-        for cand in (self.dir / p, p, self.dir.parent.parent / p):     # the folder's own copy first
-            if cand.is_file():
-                return cand
-        raise ConfigError(f"the model {rec} named by {self.dir}/manifest.json is missing: pass --model "
-                          f"or regenerate with {regenerate_hint(self.dir)}")
+        return folder_model_file(self.dir, self.manifest)
 
     @property
     def model(self) -> ANNModel:
         if self._model is None:
             path = self.model_file()
-            want = self.manifest.get("model", {}).get("sha256")
-            if want and hashlib.sha256(path.read_bytes()).hexdigest() != want:
-                raise ConfigError(f"{path} is not the model {self.dir} was generated from (sha256 differs): "
-                                  f"regenerate with {regenerate_hint(self.dir)} or pass the right --model")
+            check_model_file(path, self.dir, self.manifest)
             self._model = load_model(path)
         return self._model
 
