@@ -380,12 +380,14 @@ def test_direct_tanh_hint_counts_what_the_direct_firmware_executes(firmware):
 
 def test_default_out_keeps_each_firmwares_report(tmp_path, monkeypatch):
     """Without --out, the default firmware's report goes to build/budget and another folder's to
-    build/budget/<its name>: budgeting a second firmware does not replace the first one's report."""
+    build/budget/<its name>-<hash of its path>: budgeting a second firmware does not replace the first one's report."""
     from annmpc.cli.budget import DEFAULT_OUT, default_out
     from annmpc.fileio import DEFAULT_FIRMWARE
     monkeypatch.chdir(tmp_path)
     assert default_out(DEFAULT_FIRMWARE) == DEFAULT_OUT
     assert default_out(tmp_path / DEFAULT_FIRMWARE) == DEFAULT_OUT          # the same folder, absolute
-    assert default_out(tmp_path / "elsewhere" / "fw_hw") == DEFAULT_OUT / "fw_hw"
-    assert default_out("fw_hw/") == DEFAULT_OUT / "fw_hw"
+    hw = default_out(tmp_path / "elsewhere" / "fw_hw")
+    assert hw.parent == DEFAULT_OUT and re.fullmatch(r"fw_hw-[0-9a-f]{8}", hw.name)
+    assert default_out(tmp_path / "elsewhere" / "fw_hw/") == hw == default_out("elsewhere/fw_hw")   # one folder
     assert default_out(tmp_path / "fw_a") != default_out(tmp_path / "fw_b")
+    assert default_out(tmp_path / "a" / "gen") != default_out(tmp_path / "b" / "gen")            # one name

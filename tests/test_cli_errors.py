@@ -10,13 +10,13 @@ from annmpc.physics.params import SystemParams
 from conftest import ROOT, one_line_error, run_cli
 
 
-_one_line_error = one_line_error
+
 
 
 def test_firmware_refuses_an_unphysical_sampling_period(tmp_path):
     out, cache = tmp_path / "fw", tmp_path / "cache"
     p = run_cli("firmware", "--Ts", "1e-12", "--out", out, "--cache", cache, check=False)
-    _one_line_error(p, "Ts = 1 ps", "[1 us, 1 ms]")
+    one_line_error(p, "Ts = 1 ps", "[1 us, 1 ms]")
     assert not out.exists() and not cache.exists()          # no dataset, no model, no C
 
 
@@ -35,7 +35,7 @@ def test_plant_range_edges_are_accepted():
 def test_reproduce_rejects_bad_workers_before_building_anything(tmp_path):
     cache, out = tmp_path / "cache", tmp_path / "out"
     p = run_cli("reproduce", "--cases", "S1", "--workers", "-3", "--cache", cache, "--out", out, check=False)
-    _one_line_error(p, "--workers", "1..64", "-3")
+    one_line_error(p, "--workers", "1..64", "-3")
     assert not cache.exists() and not out.exists()
 
 
@@ -47,7 +47,7 @@ def test_train_says_what_a_dataset_is(tmp_path, content):
         path.write_bytes(content)
     out = tmp_path / "model.json"
     p = run_cli("train", "--dataset", src, "--out", out, check=False)
-    _one_line_error(p, "annmpc dataset")
+    one_line_error(p, "annmpc dataset")
     assert "pickle" not in p.stderr and not out.exists()
 
 
@@ -104,7 +104,7 @@ def test_commands_default_blas_to_one_thread(given, expect):
                                   ("simulate", "--case", "S1", "--vref", "0")])
 def test_a_zero_reference_is_refused_with_its_range(args, tmp_path):
     p = run_cli(*args, "--save", tmp_path / "x.npz", check=False)
-    _one_line_error(p, "Vref = 0 V", "(0 V, 100 kV]")
+    one_line_error(p, "Vref = 0 V", "(0 V, 100 kV]")
     assert not list(tmp_path.iterdir())
 
 
@@ -120,7 +120,7 @@ def test_firmware_checks_the_reference_and_the_declared_ranges_before_any_work(t
                           (["--margin", "0.2"], ("argument --margin", "[0.5, 100]")),
                           (["--margin", "lots"], ("argument --margin", "cannot read 'lots'"))):
         p = run_cli("firmware", *args, "--out", out, "--cache", cache, check=False)
-        _one_line_error(p, *needles)
+        one_line_error(p, *needles)
     assert not out.exists() and not cache.exists()          # no dataset, no model, no C
 
 
@@ -151,7 +151,7 @@ def test_an_explicit_declared_range_is_never_replaced():
 ])
 def test_simulate_reads_values_strictly_and_names_the_option(args, needles, tmp_path):
     p = run_cli("simulate", *args, "--save", tmp_path / "x.npz", check=False)
-    _one_line_error(p, *needles)
+    one_line_error(p, *needles)
     assert not list(tmp_path.iterdir())
 
 
@@ -166,7 +166,7 @@ def test_values_with_a_unit_or_a_minus_sign_reach_every_command():
 
 def test_sil_reports_a_negative_model_l_with_its_range(tmp_path):
     p = run_cli("sil", "--firmware", tmp_path, "--model-L", "-3m", check=False)
-    _one_line_error(p, "annmpc sil: error: --model-L must be in [1e-06, 1] H (the plant's range), got -0.003")
+    one_line_error(p, "annmpc sil: error: --model-L must be in [1e-06, 1] H (the plant's range), got -0.003")
 
 
 def test_sweep_mismatch_needs_monte_carlo(tmp_path):
@@ -180,7 +180,7 @@ def test_sweep_mismatch_needs_monte_carlo(tmp_path):
                           (["--monte-carlo", "2", "--mismatch-L", "50"], ("argument --mismatch-L", "in [0, 2]")),
                           (["--seed", "-1"], ("argument --seed",))):
         p = run_cli("sweep", "--conditions", cond, *args, "--out", out, check=False)
-        _one_line_error(p, *needles)
+        one_line_error(p, *needles)
     assert not out.exists()
 
 
@@ -192,7 +192,7 @@ def test_sweep_condition_file_errors(tmp_path, text, needles):
     cond = tmp_path / "c.toml"
     cond.write_text(f'[[conditions]]\nname = "a"\nt_end = 0.11\n{text}\nload = {{ kind = "open" }}\n')
     p = run_cli("sweep", "--conditions", cond, "--out", tmp_path / "rows.json", check=False)
-    _one_line_error(p, *needles)
+    one_line_error(p, *needles)
     assert not (tmp_path / "rows.json").exists()
 
 
@@ -200,7 +200,7 @@ def test_sweep_condition_file_errors(tmp_path, text, needles):
 def test_import_says_a_directory_is_a_directory(tmp_path, flag):
     out = tmp_path / "model.json"
     p = run_cli("import", flag, tmp_path, "--out", out, check=False)
-    _one_line_error(p, "is a directory")
+    one_line_error(p, "is a directory")
     assert not out.exists()
 
 
@@ -219,7 +219,7 @@ def test_an_unknown_option_is_named_before_a_missing_required_one():
     """argparse checks required options first: `verify-expert --bogus` said --paper-dataset was
     missing; the unknown option is the user's real mistake. Abbreviations still work."""
     p = run_cli("verify-expert", "--bogus", check=False)
-    _one_line_error(p, "annmpc verify-expert: error: unrecognized arguments: --bogus")
+    one_line_error(p, "annmpc verify-expert: error: unrecognized arguments: --bogus")
     p = run_cli("simulate", "--contr", "mpc", "--t-end", "0.11", "--json")
     assert p.returncode == 0
 
@@ -249,7 +249,7 @@ def test_options_that_would_be_ignored_or_misread_are_refused(tmp_path, args, ne
     where = {"tmp": tmp_path, "readme": ROOT / "README.md"}
     extra = ("--out", out) if args[0] in ("firmware", "budget") else ()
     p = run_cli(*(a.format(**where) for a in args), *extra, check=False)
-    _one_line_error(p, *needles)
+    one_line_error(p, *needles)
     assert not out.exists()
     assert "--load" not in run_cli("firmware", "--help").stdout      # not offered where it does nothing
 
@@ -258,7 +258,7 @@ def test_a_corrupt_manifest_says_where_and_how_to_regenerate(tmp_path):
     (tmp_path / "manifest.json").write_text('{"schema": "annmpc.manifest/1", "bad')
     for cmd in (("budget", "--firmware", tmp_path, "--out", tmp_path / "b"), ("selftest", "--firmware", tmp_path)):
         p = run_cli(*cmd, check=False)
-        _one_line_error(p, f"{tmp_path / 'manifest.json'} is not valid JSON (line 1, column",
+        one_line_error(p, f"{tmp_path / 'manifest.json'} is not valid JSON (line 1, column",
                         f"regenerate with `annmpc firmware --out {tmp_path}` (with the options")
 
 
@@ -267,7 +267,7 @@ def test_a_corrupt_manifest_says_where_and_how_to_regenerate(tmp_path):
 def test_an_empty_path_is_refused_not_read_as_the_current_folder(tmp_path, args):
     code = f"import sys; from annmpc.cli import main; sys.exit(main({list(args)!r}))"
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=60)
-    _one_line_error(p, "an empty value")
+    one_line_error(p, "an empty value")
     assert not list(tmp_path.iterdir())                     # nothing written where it ran
 
 
@@ -291,7 +291,7 @@ def test_python_dash_m_annmpc_is_the_console_script():
     assert (p.returncode, p.stdout) == (script.returncode, script.stdout) and script.stdout.strip()
     bad = subprocess.run([sys.executable, "-m", "annmpc", "train", "--epochs", "0"], capture_output=True,
                          text=True, cwd=ROOT)
-    _one_line_error(bad, "--epochs")
+    one_line_error(bad, "--epochs")
 
 
 # ------------------------------------------------------------------ found by a review of bad input (Dec 2026)
@@ -301,17 +301,17 @@ def test_an_output_that_is_a_commands_input_is_refused_and_the_input_kept(tmp_pa
     conds = tmp_path / "c.json"
     conds.write_text('{"conditions": []}')
     p = run_cli("dataset", "--conditions", conds, "--out", tmp_path / "c.npz", check=False)
-    _one_line_error(p, "the summary", "is the file --conditions reads")
+    one_line_error(p, "the summary", "is the file --conditions reads")
     assert conds.read_text() == '{"conditions": []}'
     model = tmp_path / "m.onnx"
     model.write_bytes(b"x")
-    _one_line_error(run_cli("export", "--onnx", model, "--model", model, check=False), "is the file --model reads")
+    one_line_error(run_cli("export", "--onnx", model, "--model", model, check=False), "is the file --model reads")
     assert model.read_bytes() == b"x"
     out = tmp_path / "b"
     out.mkdir()
     (out / "budget.json").write_text("{}")
     p = run_cli("budget", "--out", out, "--measured", out / "budget.json", check=False)
-    _one_line_error(p, "budget.json is the file --measured reads")
+    one_line_error(p, "budget.json is the file --measured reads")
     assert (out / "budget.json").read_text() == "{}"
 
 
@@ -343,7 +343,7 @@ def test_budget_refuses_a_cost_model_whose_estimates_would_overflow_and_keeps_it
     for name in ("budget.json", "report.md"):
         (out / name).write_text("previous")
     p = run_cli("budget", "--firmware", small_firmware, "--target", target, "--out", out, check=False)
-    _one_line_error(p, str(target), *needles)
+    one_line_error(p, str(target), *needles)
     assert all((out / n).read_text() == "previous" for n in ("budget.json", "report.md"))
 
 
@@ -364,7 +364,7 @@ def test_budget_measured_rows_are_checked_for_what_a_measurement_can_be(small_fi
     f = tmp_path / "m.json"
     f.write_text(json.dumps({"schema": "annmpc.selftest/1", "results": rows}))
     p = run_cli("budget", "--firmware", small_firmware, "--measured", f, "--out", tmp_path / "b", check=False)
-    _one_line_error(p, *needles)
+    one_line_error(p, *needles)
     assert not (tmp_path / "b").exists()
 
 
@@ -390,7 +390,7 @@ def test_a_manifest_of_another_shape_is_one_line_for_every_reader(small_firmware
     (d / "manifest.json").write_text(json.dumps(m))
     for cmd in (("selftest", "--firmware", d), ("sil", "--firmware", d, "--cases", "RL", "--t-end", "0.01"),
                 ("budget", "--firmware", d, "--out", tmp_path / "b")):
-        _one_line_error(run_cli(*cmd, check=False), *needles)
+        one_line_error(run_cli(*cmd, check=False), *needles)
 
 
 def _model_file(tmp_path, edit):
@@ -429,7 +429,7 @@ def test_a_model_file_with_fields_of_another_type_is_one_line(tmp_path, edit, ne
     path = _model_file(tmp_path, edit)
     for cmd in (("simulate", "--controller", "ann", "--model", path, "--t-end", "0.001"),
                 ("export", "--onnx", tmp_path / "m.onnx", "--model", path)):
-        _one_line_error(run_cli(*cmd, check=False), str(path), *needles)
+        one_line_error(run_cli(*cmd, check=False), str(path), *needles)
     assert not (tmp_path / "m.onnx").exists()
 
 
@@ -450,7 +450,7 @@ def test_firmware_says_a_network_without_a_hidden_layer_cannot_be_generated(tmp_
         d["weights"]["layers"][0]["W"] = [[0.1] * 8 for _ in range(7)]
     path = _model_file(tmp_path, linear)
     out = tmp_path / "fw"
-    _one_line_error(run_cli("firmware", "--model", path, "--out", out, check=False), "no hidden layer")
+    one_line_error(run_cli("firmware", "--model", path, "--out", out, check=False), "no hidden layer")
     assert not out.exists()
 
 
@@ -463,19 +463,19 @@ def test_import_mat_counts_are_whole_numbers(tmp_path, key, value, needles):
     src = tmp_path / "net.mat"
     write_mat(src, random_spec(), **{key: np.array(value)})
     out = tmp_path / "model.json"
-    _one_line_error(run_cli("import", "--mat", src, "--out", out, check=False), *needles)
+    one_line_error(run_cli("import", "--mat", src, "--out", out, check=False), *needles)
     assert not out.exists()
 
 
 def test_reproduce_refuses_figures_of_cases_it_does_not_run(tmp_path):
     p = run_cli("reproduce", "--figures", "S2", "--cases", "S1", "--out", tmp_path / "r", "--cache", tmp_path / "c",
                 check=False)
-    _one_line_error(p, "--figures S2", "not among the cases run")
+    one_line_error(p, "--figures S2", "not among the cases run")
     assert not (tmp_path / "r").exists()
 
 
 def test_export_says_a_directory_is_a_directory(tmp_path):
-    _one_line_error(run_cli("export", "--onnx", tmp_path / "m.onnx", "--model", tmp_path, check=False),
+    one_line_error(run_cli("export", "--onnx", tmp_path / "m.onnx", "--model", tmp_path, check=False),
                     "is a directory", "model.json file")
 
 
@@ -488,5 +488,5 @@ def test_firmware_refuses_options_a_given_hardware_network_would_override(tmp_pa
     FS-MPC option that contradicts the expert, or a training seed, used to be dropped silently."""
     path = _model_file(tmp_path, _hardware)
     out = tmp_path / "fw"
-    _one_line_error(run_cli("firmware", "--model", path, *args, "--out", out, check=False), *needles)
+    one_line_error(run_cli("firmware", "--model", path, *args, "--out", out, check=False), *needles)
     assert not out.exists()

@@ -158,7 +158,7 @@ def test_mismatched_use_is_refused(small_model, tmp_path):
     cond = tmp_path / "c.json"                  # sweep applies decisions at once: refused
     cond.write_text(json.dumps({"conditions": [{"name": "r", "load": {"kind": "resistive", "R": 10},
                                                 "t_end": 0.11}]}))
-    for args in (["simulate", "--controller", "ann", "--model", path],
+    for args in (["simulate", "--controller", "ann", "--model", path, "--Ts", "25u"],
                  ["simulate", "--controller", "ann", "--model", path, "--computation-delay", "--L", "3m"],
                  ["firmware", "--model", path, "--Ts", "25u", "--out", tmp_path / "x"],
                  ["sweep", "--controller", "ann", "--model", path, "--conditions", cond]):
@@ -168,6 +168,10 @@ def test_mismatched_use_is_refused(small_model, tmp_path):
     ok = json.loads(run_cli("simulate", "--controller", "ann", "--model", path, "--computation-delay",
                             "--load", "open", "--json").stdout)
     assert abs(ok["v1_peak_V"] / ok["vref_peak_V"] - 1) < 0.05
+    # without --computation-delay simulate applies the delay the network was trained for
+    taken = json.loads(run_cli("simulate", "--model", path, "--load", "open", "--json").stdout)
+    assert taken["computation_delay"] is True and taken["from_model"]["computation_delay"] is True
+    assert taken["thd_percent"] == ok["thd_percent"]
 
 
 def test_hardware_options_are_checked_before_any_work(tmp_path):

@@ -348,3 +348,21 @@ def test_apply_python_needs_the_host_build():
         check_apply(fw, ["annmpc_mpc_f32"], "python", target)
         check_apply(fw, ["annmpc_ann_f32"], "c", target)
     check_apply(fw, ["annmpc_ann_f32"], "python", "host")
+
+
+@pytest.mark.parametrize("args, needle", [
+    (("--cases", "S1", "--controllers", "mpc_q32"), "regenerate the firmware"),
+    (("--cases", "RL", "--controllers", "mpc_f32", "--apply", "python"), "--apply python needs the host build"),
+])
+def test_pil_refusals_come_before_the_port_opens(kit, tmp_path, args, needle):
+    """A run the target cannot do is refused before the port is opened (a missing port here, so
+    the port's error would show if the refusal came later) and before the link-time line."""
+    r = run_cli("sil", "--firmware", kit[0], "--pil", tmp_path / "no-such-port", *args, "--t-end", "0.11",
+                "--no-progress", check=False)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert needle in r.stderr and "no-such-port" not in r.stderr, r.stderr
+
+
+def test_no_controllers_named_is_refused(kit):
+    r = run_cli("sil", "--firmware", kit[0], "--controllers", ",", check=False)
+    assert r.returncode == 2 and "no controllers named in ','" in r.stderr and "Traceback" not in r.stderr

@@ -51,7 +51,7 @@ def _sim(*args):
     return json.loads(p.stdout)
 
 
-_one_line_error = one_line_error
+
 
 
 # ---------------------------------------------------------------- the plant from the model
@@ -94,7 +94,7 @@ def test_an_explicit_option_wins_where_the_network_allows_it(hw_model):
 ])
 def test_an_option_that_contradicts_the_network_is_refused(hw_model, tmp_path, args, needles):
     p = run_cli("simulate", "--model", hw_model, *args, *SHORT, "--save", tmp_path / "w.npz", check=False)
-    _one_line_error(p, str(hw_model), *needles)
+    one_line_error(p, str(hw_model), *needles)
     assert not list(tmp_path.iterdir())
 
 
@@ -132,7 +132,7 @@ def test_firmware_without_its_network_names_the_command_that_regenerates_it(tmp_
     assert json.loads(ok.stdout)["controller"]["model"] == str(old.with_suffix(".model.json"))
     old.with_suffix(".model.json").unlink()
     p = run_cli("simulate", "--firmware", old, "--save", tmp_path / "w.npz", check=False)
-    _one_line_error(p, f"--firmware {old}: the model", "is missing", f"`annmpc firmware --out {old}`")
+    one_line_error(p, "--firmware: the model", "is missing", f"`annmpc firmware --out {old}`")
     assert not (tmp_path / "w.npz").exists()
 
 
@@ -140,21 +140,21 @@ def test_firmware_whose_model_json_was_replaced_is_refused(tmp_path, hw_firmware
     d = tmp_path / "gen"
     shutil.copytree(hw_firmware, d)
     random_model(9).save(d / "model.json")
-    _one_line_error(run_cli("simulate", "--firmware", d, check=False), "is not the model", "was generated from "
+    one_line_error(run_cli("simulate", "--firmware", d, check=False), "is not the model", "was generated from "
                     "(sha256 differs)", "regenerate with `annmpc firmware --out")
 
 
 @pytest.mark.parametrize("args, needles", [
     (("--firmware", "{fw}", "--model", "{fw}/model.json"), ("--model and --firmware exclude each other",)),
     (("--firmware", "{fw}", "--controller", "mpc"), ("--firmware applies to --controller ann only",)),
-    (("--firmware", "{tmp}/none"), ("no generated firmware there (no manifest.json)", "`annmpc firmware --out")),
+    (("--firmware", "{tmp}/none"), ("--firmware: no manifest.json in", "`annmpc firmware --out")),
     (("--firmware", "{fw}/model.json"), ("is a file: it takes the folder",)),
     (("--controller", "ann"), ("needs --model model.json", "or --firmware DIR")),
 ])
 def test_firmware_bad_input(hw_firmware, tmp_path, args, needles):
     where = {"fw": hw_firmware, "tmp": tmp_path}
     p = run_cli("simulate", *(a.format(**where) for a in args), "--save", tmp_path / "w.npz", check=False)
-    _one_line_error(p, *needles)
+    one_line_error(p, *needles)
     assert not list(tmp_path.iterdir())
 
 
@@ -170,12 +170,12 @@ def test_export_takes_exactly_one_network(hw_firmware, tmp_path):
     out = tmp_path / "m.onnx"
     for args, needles in ((("--firmware", hw_firmware, "--model", hw_firmware / "model.json"), ("not both",)),
                           ((), ("--model model.json or --firmware DIR", "give one")),
-                          (("--firmware", tmp_path / "none"), ("no generated firmware there",)),
+                          (("--firmware", tmp_path / "none"), ("--firmware: no manifest.json in",)),
                           (("--model", hw_firmware), ("is a directory", "--firmware DIR"))):
-        _one_line_error(run_cli("export", "--onnx", out, *args, check=False), *needles)
+        one_line_error(run_cli("export", "--onnx", out, *args, check=False), *needles)
     old = porting_firmware(tmp_path / "old", steps=16)
     old.with_suffix(".model.json").unlink()                # an old folder whose named model is gone
-    _one_line_error(run_cli("export", "--onnx", out, "--firmware", old, check=False), "is missing",
+    one_line_error(run_cli("export", "--onnx", out, "--firmware", old, check=False), "is missing",
                     "`annmpc firmware --out")
     assert not out.exists()
 
@@ -194,6 +194,33 @@ def test_case_rl_is_the_rl_case_sil_runs(name):
 
 def test_an_unknown_case_lists_every_name(tmp_path):
     p = run_cli("simulate", "--case", "RL2", "--save", tmp_path / "w.npz", check=False)
-    _one_line_error(p, "--case RL2: unknown case", "S1..S50", "T1..T70", "RL")
+    one_line_error(p, "--case: unknown case 'RL2'", "S1..S50", "T1..T70", "RL")
     assert not list(tmp_path.iterdir())
     assert "RL (100 ohm + 10 mH" in run_cli("simulate", "--help").stdout
+
+
+def test_a_partly_declared_plant_is_checked_once_with_the_options(tmp_path):
+    """A network whose plant names no Vref (control.ann allows it), for Vdc = 250 V: the default
+    Vref (200 V) alone would exceed 2/3 Vdc, the run with --vref 150 does not."""
+    m = _hardware_model()
+    m.plant = {k: v for k, v in {**PLANT, "Vdc": 250.0}.items() if k != "Vref"}
+    path = tmp_path / "part.json"
+    m.check().save(path)
+    out = _sim("--model", path, "--vref", "150", *SHORT)
+    assert out["params"]["Vdc"] == 250.0 and out["params"]["Vref"] == 150.0
+    assert "Vref" not in out["from_model"] and out["from_model"]["Vdc"] == 250.0
+
+
+def test_firmware_of_a_network_that_runs_anywhere_runs_on_the_folders_plant(tmp_path):
+    """The paper profile's network declares no plant: --firmware DIR runs it on the plant the
+    folder was generated for (as sil does), an option still wins."""
+    from annmpc.physics.params import SystemParams
+    d = porting_firmware(tmp_path / "paper", params=SystemParams(**PLANT), steps=16)
+    out = _sim("--firmware", d, *SHORT)
+    for k, v in PLANT.items():
+        assert out["params"][k] == pytest.approx(v), k
+    assert out["from_model"]["Ts"] == pytest.approx(PLANT["Ts"]) and "computation_delay" not in out["from_model"]
+    out = _sim("--firmware", d, "--Ts", "25u", *SHORT)
+    assert out["params"]["Ts"] == pytest.approx(25e-6) and "Ts" not in out["from_model"]
+    p = run_cli("simulate", "--firmware", d, *SHORT)
+    assert f"simulate: as the firmware {d} was generated: Ts = 28 us" in p.stderr and "(rated)" not in p.stderr

@@ -22,8 +22,9 @@ def register(sub) -> None:
                                    "Writes report.md, budget.json and budget.png.")
     add_firmware_arg(b, "folder with manifest.json", type=Path, default=DEFAULT_FIRMWARE)
     b.add_argument("--out", type=Path, metavar="DIR",
-                   help=f"output folder (default {DEFAULT_OUT} for the default firmware, {DEFAULT_OUT}/NAME for "
-                        f"--firmware .../NAME, so one firmware's report does not replace another's)")
+                   help=f"output folder (default {DEFAULT_OUT} for the default firmware, {DEFAULT_OUT}/NAME-HASH for "
+                        f"--firmware .../NAME, HASH from its absolute path, so one firmware's report does not "
+                        f"replace another's)")
     b.add_argument("--target", default="f28335", help="cost model: a name in codegen/targets/ or a .toml path")
     b.add_argument("--measured", type=Path, metavar="FILE.json",
                    help="cycles measured on the target (the self-test's JSON: `annmpc selftest --targets pil "
@@ -36,12 +37,14 @@ def register(sub) -> None:
 
 
 def default_out(firmware) -> Path:
-    """Where the report goes without --out: build/budget for the default firmware folder, else a
-    subfolder named after the firmware folder."""
+    """Where the report goes without --out: build/budget for the default firmware folder, else
+    build/budget/NAME-HASH, NAME the folder's and HASH 8 hex digits of its absolute path (two
+    folders of one name elsewhere do not share a report)."""
+    import hashlib
     fw = Path(firmware).resolve()
-    if fw == DEFAULT_FIRMWARE.resolve() or not fw.name:
+    if fw == DEFAULT_FIRMWARE.resolve():
         return DEFAULT_OUT
-    return DEFAULT_OUT / fw.name
+    return DEFAULT_OUT / f"{fw.name or 'root'}-{hashlib.sha256(str(fw).encode()).hexdigest()[:8]}"
 
 
 def cmd_budget(a) -> int:

@@ -199,7 +199,7 @@ def get_case(name: str):
     try:
         return resolve(name)
     except ConfigError as e:
-        raise UsageError(f"--case {name}: {e}") from None
+        raise UsageError(f"--case: {e}") from None
 
 
 def plant_overrides(a) -> dict:
@@ -217,16 +217,16 @@ def plant_from_args(a, *, default_rotation: str | None = None, defaults: dict | 
     t_end = None
     if getattr(a, "case", None):
         c = get_case(a.case)
-        base, load, case, t_end = c.params, c.load, c.name, c.t_end
+        base, load, case, t_end = c.params.to_dict(), c.load, c.name, c.t_end
     else:
-        base = SystemParams(**{**SystemParams().to_dict(), **(defaults or {})})
+        base = {**SystemParams().to_dict(), **(defaults or {})}     # checked once, with the options below
     over = plant_overrides(a)
     if "rotation" not in over and default_rotation:
         over["rotation"] = default_rotation
     elif default_rotation and over["rotation"] != default_rotation:
         print(f"warning: --rotation {over['rotation']} overrides the rotation the network was trained on "
               f"({default_rotation}): its inputs see a reference turning the other way", file=sys.stderr)
-    params = SystemParams(**{**base.to_dict(), **over})
+    params = SystemParams(**{**base, **over})
     kind = a.load or (load.kind if load is not None else "resistive")
     if kind == "resistive":
         R = a.R if a.R is not None else (load.R if isinstance(load, (Resistive, RL)) else 10.0)
@@ -262,33 +262,23 @@ def add_firmware_arg(p, what: str = "generated firmware folder", **kw) -> None:
                    help=what if default is None else f"{what} (default {DEFAULT_FIRMWARE})", **kw)
 
 
-def firmware_model(folder, flag: str = "--firmware") -> Path:
-    """The network a generated firmware folder carries (its model.json, as `sil` and `budget`
-    read it: verify.firmware.folder_model_file), checked against the sha256 its manifest records;
-    only manifest.json and the network are read (a folder whose C was edited for a port still
-    gives its network)."""
-    from ..fileio import MANIFEST_SCHEMA, regenerate_hint
+def firmware_model(folder, flag: str = "--firmware") -> tuple:
+    """(the network a generated firmware folder carries, its manifest): the model file as `sil`
+    finds it (verify.firmware.folder_model_file: its model.json first), checked against the sha256
+    the manifest records; only manifest.json and the network are checked (a folder whose C was
+    edited for a port still gives its network)."""
+    from ..verify.cbuild import read_manifest
     from ..verify.firmware import check_model_file, folder_model_file
     d = Path(folder)
-    man = d / "manifest.json"
     if d.exists() and not d.is_dir():
         raise UsageError(f"{flag} {d} is a file: it takes the folder `annmpc firmware` wrote")
     try:
-        m = json.loads(man.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UsageError(f"{flag} {d}: no generated firmware there (no manifest.json): run {regenerate_hint(d)} "
-                         "first") from None
-    except (OSError, ValueError) as e:
-        raise UsageError(f"{flag} {d}: cannot read {man} ({getattr(e, 'strerror', None) or e}): regenerate with "
-                         f"{regenerate_hint(d)}") from None
-    if not isinstance(m, dict) or m.get("schema") != MANIFEST_SCHEMA:
-        raise UsageError(f"{flag} {d}: {man} is not the manifest of an annmpc firmware folder")
-    try:
+        m = read_manifest(d, check_files=False)
         path = folder_model_file(d, m)
         check_model_file(path, d, m)
     except ConfigError as e:
-        raise UsageError(f"{flag} {d}: {e}") from None
-    return path
+        raise UsageError(f"{flag}: {e}") from None
+    return path, m
 
 
 def add_mpc_args(p: argparse.ArgumentParser) -> None:

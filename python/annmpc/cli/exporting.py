@@ -14,7 +14,7 @@ def cmd_export(a) -> int:
     if bool(a.model) == bool(a.firmware):
         raise UsageError("export takes the network from --model model.json or --firmware DIR (a folder annmpc "
                          "firmware wrote): " + ("not both" if a.model else "give one"))
-    flag, mpath = ("--model", Path(a.model)) if a.model else ("--firmware", firmware_model(a.firmware))
+    flag, mpath = ("--model", Path(a.model)) if a.model else ("--firmware", firmware_model(a.firmware)[0])
     check_out_file(a.onnx, "--onnx", suffix=".onnx", inputs=[(flag, mpath)])
     outputs = ox.resolve_outputs(comma_list(a.outputs))
     if mpath.is_dir():

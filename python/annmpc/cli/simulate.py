@@ -6,10 +6,12 @@ import json
 import math
 import sys
 import time
+from pathlib import Path
 
 from ..fileio import jsonable
 from ..physics.loads import describe_load, load_to_dict
 from .common import (
+    LOAD_OPTIONS,
     UsageError,
     add_firmware_arg,
     add_mpc_args,
@@ -31,15 +33,16 @@ def cmd_simulate(a) -> int:
         check_out_file(a.save, "--save", suffix=".npz")
     if a.plot:
         check_plot(a.plot)
-    controller, default_rotation, ctrl_info, model, where = _make_controller(a)
-    taken = _from_model(a, model, where)
+    controller, default_rotation, ctrl_info, model, where, fw_plant = _make_controller(a)
+    taken, source = _from_model(a, model, where, fw_plant)
+    rated = bool(model is not None and model.plant and not a.case)      # a hardware network's Vref is its rated one
     delay = taken.get("computation_delay", bool(a.computation_delay))
     plant = {k: v for k, v in taken.items() if k != "computation_delay"}
     params, load, case, case_t_end = plant_from_args(a, default_rotation=default_rotation, defaults=plant)
     if model is not None:
         _check_use(a, model, params, delay, where, case, load)
     if taken and not a.json:
-        print(_taken_text(taken, model, where), file=sys.stderr)
+        print(_taken_text(taken, source, rated), file=sys.stderr)
     t_end = a.t_end if a.t_end is not None else (case_t_end if case_t_end and case_t_end >= 0.11 else 0.14)
     if not (math.isfinite(t_end) and 0 < t_end <= 10.0):
         raise UsageError(f"--t-end must be in (0, 10] s, got {t_end:g}")
@@ -81,7 +84,8 @@ def cmd_simulate(a) -> int:
 
 def _make_controller(a):
     """(controller or factory(params), default rotation, info dict, the network or None, where it
-    came from). --model or --firmware DIR (its DIR/model.json) choose the ANN controller."""
+    came from, the firmware folder's plant or None). --model or --firmware DIR (its DIR/model.json)
+    choose the ANN controller."""
     if a.model and a.firmware:
         raise UsageError(f"--model and --firmware exclude each other (--firmware {a.firmware} runs the network "
                          "it carries, its model.json)")
@@ -90,17 +94,17 @@ def _make_controller(a):
             raise UsageError(f"{'--model' if a.model else '--firmware'} applies to --controller ann only")
         from ..control.mpc import FSMPC
         opts = mpc_options_from_args(a)
-        return (lambda params: FSMPC(params, opts)), None, {"name": "mpc", **opts.to_dict()}, None, None
+        return (lambda params: FSMPC(params, opts)), None, {"name": "mpc", **opts.to_dict()}, None, None, None
     if not (a.model or a.firmware):
         raise UsageError("--controller ann needs --model model.json (see annmpc train) or --firmware DIR "
                          "(a folder annmpc firmware wrote)")
     from ..control.ann import ANNController, load_model
-    path = firmware_model(a.firmware) if a.firmware else a.model
+    path, manifest = firmware_model(a.firmware) if a.firmware else (Path(a.model), None)
     model = load_model(path)
     info = {"name": "ann", "model": str(path), "hidden": model.hidden, "profile": model.profile}
     if a.firmware:
-        info["firmware"] = str(a.firmware)
-    return ANNController(model), model.rotation, info, model, str(path)
+        info["firmware"] = str(Path(a.firmware))
+    return ANNController(model), model.rotation, info, model, str(path), manifest and manifest["plant"]
 
 
 # SystemParams fields a network's declared plant gives a run (its rotation comes from the model's own
@@ -108,13 +112,15 @@ def _make_controller(a):
 _PLANT_FIELDS = ("Ts", "L", "C", "Vdc", "Vref", "f", "R_f")
 
 
-def _from_model(a, model, where) -> dict:
-    """What the network gives the run where the command line does not: its declared plant's
-    fields (without --case, which names a plant of its own) and whether decisions are applied one
-    period late (``computation_delay``). An explicit option that contradicts the network is refused
-    here, naming that option, before the plant it makes is checked."""
+def _from_model(a, model, where, fw_plant=None) -> tuple:
+    """(what the run takes where the command line does not, where from): the network's declared
+    plant's fields, else (a network that runs anywhere) the plant of the firmware folder it came
+    from, as sil runs it -- neither with --case, which names a plant of its own -- and whether
+    decisions are applied one period late (``computation_delay``). An explicit option that
+    contradicts the network is refused here, naming that option, before the plant it makes is
+    checked."""
     if model is None:
-        return {}
+        return {}, ""
     from types import SimpleNamespace
 
     from ..control.ann import check_use
@@ -128,9 +134,16 @@ def _from_model(a, model, where) -> dict:
         # contradicts it rather than a consequence (say --Vdc 250: the rated Vref above 2/3 Vdc)
         check_use(model, SimpleNamespace(**{**SystemParams().to_dict(), **declared, **given}), where=where)
         out = {k: float(v) for k, v in declared.items() if k not in given}
+        source = f"the {model.profile} network {where} was trained"
+    elif fw_plant and not a.case:
+        given = plant_overrides(a)
+        out = {k: float(fw_plant[k]) for k in _PLANT_FIELDS if k in fw_plant and k not in given}
+        source = f"the firmware {Path(a.firmware)} was generated"
+    else:
+        source = f"the network {where} was trained"
     if a.computation_delay is None and model.computation_delay:
         out["computation_delay"] = True
-    return out
+    return out, source
 
 
 def _check_use(a, model, params, delay, where, case, load) -> None:
@@ -150,23 +163,22 @@ def _check_use(a, model, params, delay, where, case, load) -> None:
 def _load_options(load) -> str:
     """The options that choose ``load`` ('--load rl --R 100 --L-load 10m')."""
     from ..physics.units import fmt_si
-    flags = {"R": "--R", "L_load": "--L-load", "R_nl": "--R-nl", "C_nl": "--C-nl", "R_s": "--R-s", "L_s": "--L-s"}
     d = load_to_dict(load)
     out = [f"--load {load.kind}"]
-    for k, flag in flags.items():
+    for flag, k in LOAD_OPTIONS[1:]:
         if isinstance(d.get(k), (int, float)):
             out.append(f"{flag} {fmt_si(float(d[k])).replace(' ', '')}")
     return " ".join(out)
 
 
-def _taken_text(taken: dict, model, where) -> str:
+def _taken_text(taken: dict, source: str, rated: bool) -> str:
     from ..physics.params import RANGES
     from ..physics.units import fmt_si
-    items = [f"{k} = {fmt_si(v, RANGES[k][3])}" + (" (rated)" if k == "Vref" else "") for k, v in taken.items()
+    items = [f"{k} = {fmt_si(v, RANGES[k][3])}" + (" (rated)" if k == "Vref" and rated else "") for k, v in taken.items()
              if k in _PLANT_FIELDS and not (k == "R_f" and v == 0)]
     if taken.get("computation_delay"):
         items.append("--computation-delay")
-    return f"simulate: as the {model.profile} network {where} was trained: {', '.join(items)}"
+    return f"simulate: as {source}: {', '.join(items)}"
 
 
 def _save_npz(path, res, summary_dict) -> None:
@@ -235,10 +247,10 @@ def register(sub) -> None:
                    help="controller (default mpc; ann with --model or --firmware)")
     s.add_argument("--model", metavar="model.json",
                    help="the network for --controller ann; a network that declares its plant (the hardware "
-                        "profile) gives the run its Ts, L, C, Vdc, rated Vref and f (unless --case names a plant) "
+                        "profile) gives the run its Ts, L, C, Vdc, rated Vref, f and R_f (unless --case names a plant) "
                         "and --computation-delay, where no option gives them (one that contradicts it is refused)")
-    add_firmware_arg(s, "a folder annmpc firmware wrote: run the network it carries (DIR/model.json), as "
-                        "--model DIR/model.json would", default=None)
+    add_firmware_arg(s, "a folder annmpc firmware wrote: run the network it carries (DIR/model.json) on the "
+                        "folder's plant, as sil does (a hardware network's own plant is the folder's)", default=None)
     add_plant_args(s)
     add_mpc_args(s)
     s.add_argument("--computation-delay", action="store_true", default=None,

@@ -39,7 +39,9 @@ class BuiltControllers:
                           f"(have: {', '.join(c['name'] for c in self.manifest['controllers'])})")
 
 
-def read_manifest(directory) -> dict:
+def read_manifest(directory, *, check_files: bool = True) -> dict:
+    """The folder's manifest.json, its shape checked; ``check_files``: and every file it lists
+    against its sha256 (False: a folder whose C was edited for a port still gives its network)."""
     d = Path(directory)
     path = d / "manifest.json"
     try:
@@ -52,7 +54,7 @@ def read_manifest(directory) -> dict:
     if not isinstance(m, dict) or m.get("schema") != MANIFEST_SCHEMA:
         raise ConfigError(f"{path}: unknown manifest schema {m.get('schema') if isinstance(m, dict) else m!r}")
     _check_manifest_shape(m, f"{path}", f"regenerate with {regenerate_hint(d)}")
-    for name, digest in m["files"].items():
+    for name, digest in (m["files"].items() if check_files else ()):
         f = d / name
         if not f.is_file() or hashlib.sha256(f.read_bytes()).hexdigest() != digest:
             raise ConfigError(f"{f} is missing or does not match manifest.json: regenerate with {regenerate_hint(d)}")

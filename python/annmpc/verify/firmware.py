@@ -271,4 +271,6 @@ def resolve_controllers(fw: Firmware, text: str | None) -> list:
         if len(hits) != 1:
             raise ConfigError(f"unknown controller {item!r} (have: {', '.join(fw.names)})")
         out.append(hits[0])
+    if not out:
+        raise ConfigError(f"no controllers named in {text!r} (have: {', '.join(fw.names)})")
     return out
