@@ -490,3 +490,21 @@ def test_firmware_refuses_options_a_given_hardware_network_would_override(tmp_pa
     out = tmp_path / "fw"
     one_line_error(run_cli("firmware", "--model", path, *args, "--out", out, check=False), *needles)
     assert not out.exists()
+
+
+@pytest.mark.parametrize("cmd", [("sil",), ("selftest",), ("pil-host",), ("budget", "--out", "{tmp}/b"),
+                                 ("simulate",), ("export", "--onnx", "{tmp}/m.onnx")])
+def test_firmware_given_a_file_is_one_line(tmp_path, cmd):
+    """Every command that reads a generated folder refuses a file in one line (selftest and
+    pil-host raised NotADirectoryError; sil and budget told the user to generate into the file)."""
+    f = tmp_path / "model.json"
+    f.write_text("{}")
+    p = run_cli(*(c.format(tmp=tmp_path) for c in cmd), "--firmware", f, check=False)
+    one_line_error(p, f"{f} is a file: a generated firmware folder is wanted")
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["model.json"]
+
+
+@pytest.mark.parametrize("cmd", [("sil", "--baud", "9600"), ("sil", "--pil-timeout", "3"),
+                                 ("selftest", "--targets", "host", "--baud", "9600")])
+def test_link_options_without_a_pil_link_are_refused(cmd):
+    one_line_error(run_cli(*cmd, check=False), "to a PIL link only")

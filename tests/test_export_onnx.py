@@ -83,6 +83,7 @@ def test_graph_metadata_opset_and_determinism(imported, tmp_path):
     assert json.loads(meta["classes"]) == ["100", "110", "010", "011", "001", "101", "111"]
     assert json.loads(meta["outputs"]) == ["logits", "decision"] and meta["dtype"] == "float32"
     assert meta["profile"] == "imported" and meta["rotation"] == "paper" and "stateless" in meta["state"]
+    assert meta["units"].startswith("SI (A, V); the 8 features") and json.loads(meta["plant"]) is None
     assert [o.name for o in m.graph.output] == ["logits", "decision"]
     assert [n.op_type for n in m.graph.node] == ["Mul", "Add", "Gemm", "Tanh", "Gemm", "Sigmoid", "Gemm", "ArgMax"]
     assert "logits" in m.graph.doc_string and "first maximum" in m.graph.doc_string
@@ -128,3 +129,74 @@ def test_bad_options_one_line_errors(imported, tmp_path):
     # logits is always an output: added when --outputs leaves it out
     p = run_cli("export", "--onnx", tmp_path / "y.onnx", "--model", mpath, "--outputs", "decision", "--json")
     assert json.loads(p.stdout)["outputs"] == ["logits", "decision"]
+
+
+# ---------------------------------------------------------------- what the metadata says about the network
+def _unit(name):
+    """The unit a feature's value has, from its name (independent of the exporter's table)."""
+    kind, i = feat.source(name)
+    return "0/1" if kind == "applied" else {"i": "A", "v": "V"}[feat.INPUT_NAMES[i][0]]
+
+
+def _exported_meta(model, path):
+    model.save(path.with_suffix(".json"))
+    run_cli("export", "--onnx", path, "--model", path.with_suffix(".json"))
+    m = onnx.load(str(path))
+    return {p.key: p.value for p in m.metadata_props}, m.graph.doc_string, load_model(path.with_suffix(".json"))
+
+
+def _check_inputs(meta, model):
+    assert json.loads(meta["features"]) == list(model.features)
+    assert json.loads(meta["feature_units"]) == [_unit(f) for f in model.features]
+    inputs = json.loads(meta["inputs"])
+    assert [(e["index"], e["name"], e["unit"]) for e in inputs] == [(j, f, _unit(f)) for j, f in
+                                                                   enumerate(model.features)]
+    for e in inputs:
+        kind, i = feat.source(e["name"])
+        assert e["source"] == kind and e["sample"] == {"in": "k", "prev": "k-1", "applied": "applied"}[kind]
+        assert e["measurement"] == (None if kind == "applied" else feat.INPUT_NAMES[i])
+        assert e["meaning"]
+    units = meta["units"]
+    assert f"the {model.inputs} features" in units and "the 8 measurements" not in units
+    assert units.endswith(", ".join(f"{f} {_unit(f)}" for f in model.features))
+
+
+def test_paper_network_metadata(tmp_path):
+    meta, doc, model = _exported_meta(random_model(seed=3), tmp_path / "paper.onnx")
+    assert model.profile == "paper" and model.plant is None and model.expert is None
+    _check_inputs(meta, model)
+    assert meta["units"].startswith("SI (A, V); the 8 features") and "0/1" not in meta["units"]
+    assert meta["profile"] == "paper"
+    assert json.loads(meta["plant"]) is None and json.loads(meta["plant_units"]) == {}
+    assert json.loads(meta["computation_delay"]) is False and json.loads(meta["expert"]) is None
+    assert "declares no plant" in meta["use"] and "applied at once" in meta["use"]
+    assert meta["use"] in doc and "SI (A, V)" in doc
+
+
+def test_hardware_network_metadata_declares_its_plant_delay_and_expert(tmp_path):
+    """A 13-input network (measurements at k without io, if/vc at k-1, the applied vector) trained
+    for one plant with a one-period delay: the metadata says so, from the model's own fields."""
+    from annmpc.physics.params import RANGES, SystemParams
+    from gen_probe import EXPERT_13
+    m = random_model(seed=6, features=EXPERT_13)
+    m.rotation = "positive"
+    m.profile, m.computation_delay = "hardware", True
+    m.plant = SystemParams(Ts=28e-6, L=3e-3, C=45e-6, Vdc=510.0, Vref=220.0, f=50.0, R_f=0.05).to_dict()
+    m.expert = {"kind": "fsmpc", "delay_comp": True, "horizon": 2}
+    meta, doc, model = _exported_meta(m.check(), tmp_path / "hw.onnx")
+    assert model.inputs == 13
+    _check_inputs(meta, model)
+    assert meta["units"].startswith("SI (A, V); switch states 0/1; the 13 features")
+    assert json.loads(meta["feature_units"]).count("0/1") == 3
+    assert meta["profile"] == "hardware" == model.profile
+    plant = json.loads(meta["plant"])
+    assert plant == model.plant and plant["Ts"] == 28e-6 and plant["Vref"] == 220.0     # exact (JSON floats)
+    assert json.loads(meta["plant_units"]) == {k: RANGES[k][3] for k in model.plant if k in RANGES}
+    assert "rotation" not in json.loads(meta["plant_units"])
+    assert json.loads(meta["computation_delay"]) is True is model.computation_delay
+    expert = json.loads(meta["expert"])
+    assert expert == model.expert and expert["horizon"] == 2 and expert["delay_comp"] is True
+    for text in ("hardware network", "one plant only", "Ts = 28 us", "L = 3 mH", "C = 45 uF", "Vdc = 510 V",
+                 "Vref = 220 V", "f = 50 Hz", "one period late", "horizon 2", "delay compensation on"):
+        assert text in meta["use"], text
+    assert meta["use"] in doc and "switch states 0/1" in doc

@@ -351,7 +351,8 @@ def test_apply_python_needs_the_host_build():
 
 
 @pytest.mark.parametrize("args, needle", [
-    (("--cases", "S1", "--controllers", "mpc_q32"), "regenerate the firmware"),
+    (("--cases", "S1", "--controllers", "mpc_q32"), "run loads on the firmware's own plant with --loads"),
+    (("--cases", "RL", "--controllers", "mpc_q32", "--model-L", "2.2m"), "--model-L/--model-C need the MPC C"),
     (("--cases", "RL", "--controllers", "mpc_f32", "--apply", "python"), "--apply python needs the host build"),
 ])
 def test_pil_refusals_come_before_the_port_opens(kit, tmp_path, args, needle):

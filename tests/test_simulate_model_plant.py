@@ -148,7 +148,7 @@ def test_firmware_whose_model_json_was_replaced_is_refused(tmp_path, hw_firmware
     (("--firmware", "{fw}", "--model", "{fw}/model.json"), ("--model and --firmware exclude each other",)),
     (("--firmware", "{fw}", "--controller", "mpc"), ("--firmware applies to --controller ann only",)),
     (("--firmware", "{tmp}/none"), ("--firmware: no manifest.json in", "`annmpc firmware --out")),
-    (("--firmware", "{fw}/model.json"), ("is a file: it takes the folder",)),
+    (("--firmware", "{fw}/model.json"), ("is a file: a generated firmware folder is wanted",)),
     (("--controller", "ann"), ("needs --model model.json", "or --firmware DIR")),
 ])
 def test_firmware_bad_input(hw_firmware, tmp_path, args, needles):
@@ -224,3 +224,14 @@ def test_firmware_of_a_network_that_runs_anywhere_runs_on_the_folders_plant(tmp_
     assert out["params"]["Ts"] == pytest.approx(25e-6) and "Ts" not in out["from_model"]
     p = run_cli("simulate", "--firmware", d, *SHORT)
     assert f"simulate: as the firmware {d} was generated: Ts = 28 us" in p.stderr and "(rated)" not in p.stderr
+
+
+@pytest.mark.parametrize("args, needles", [
+    (("--horizon", "3"), ("--horizon: FS-MPC option applies to --controller mpc only",)),
+    (("--delay-comp", "--lambda-u", "10"), ("--delay-comp, --lambda-u: FS-MPC options apply",)),
+    (("--t-end", "0.05"), ("shorter than the THD window",)),     # the 'as trained' note not printed first
+])
+def test_ann_run_refusals_are_one_line(hw_model, tmp_path, args, needles):
+    p = run_cli("simulate", "--model", hw_model, *args, "--save", tmp_path / "w.npz", check=False)
+    one_line_error(p, *needles)
+    assert not list(tmp_path.iterdir())

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..fileio import jsonable, regenerate_hint
+from ..fileio import jsonable
 from .common import DEFAULT_FIRMWARE, UsageError, add_firmware_arg
 
 DEFAULT_OUT = Path("build") / "budget"
@@ -57,8 +57,8 @@ def cmd_budget(a) -> int:
     for name in OUTPUT_FILES:
         check_out_file(out / name, inputs=inputs)
     budget.load_target(a.target)                 # a bad cost model fails before the work, naming the field
-    if not (Path(a.firmware) / "manifest.json").is_file():
-        raise UsageError(f"no manifest.json in {a.firmware}: run {regenerate_hint(a.firmware)} first, or pass --firmware DIR")
+    from ..verify.cbuild import read_manifest
+    read_manifest(a.firmware, check_files=False)  # a missing folder, a file, a bad manifest: one line, before the work
     measured = meas.load_measured(a.measured) if a.measured else None        # a bad file fails before the work
     data = jsonable(budget.collect(a.firmware, target=a.target, measure=a.measure, m4=a.m4))
     if measured is not None:

@@ -270,8 +270,6 @@ def firmware_model(folder, flag: str = "--firmware") -> tuple:
     from ..verify.cbuild import read_manifest
     from ..verify.firmware import check_model_file, folder_model_file
     d = Path(folder)
-    if d.exists() and not d.is_dir():
-        raise UsageError(f"{flag} {d} is a file: it takes the folder `annmpc firmware` wrote")
     try:
         m = read_manifest(d, check_files=False)
         path = folder_model_file(d, m)
@@ -295,6 +293,18 @@ def add_mpc_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--measured-io", action="store_true", help="use the measured load current instead of the estimate")
 
 
+# the FS-MPC options: (flag, MPCOptions field); an option left at MPCOptions' default was not given
+MPC_FLAGS = (("--delay-comp", "delay_comp"), ("--horizon", "horizon"), ("--measured-io", "measured_io"),
+             ("--lambda-u", "lambda_u"))
+
+
+def mpc_flags_given(a) -> list:
+    """The FS-MPC flags given on the command line (a value other than MPCOptions()'s)."""
+    from ..control.mpc import MPCOptions
+    opts, unset = mpc_options_from_args(a), MPCOptions()
+    return [flag for flag, field in MPC_FLAGS if getattr(opts, field) != getattr(unset, field)]
+
+
 def mpc_options_from_args(a):
     from ..control.mpc import MPCOptions
     return MPCOptions(delay_comp=a.delay_comp, horizon=a.horizon, measured_io=a.measured_io,
@@ -303,12 +313,24 @@ def mpc_options_from_args(a):
 
 def add_pil_link_args(g) -> None:
     """Serial-link options of a PIL target (``annmpc sil --pil``, ``annmpc selftest --targets pil``)."""
-    g.add_argument("--baud", type=int_in(300, 12_000_000), default=115200, help="PIL baud rate (default 115200)")
-    g.add_argument("--pil-timeout", type=si_value("s"), default=2.0, metavar="S",
-                   help="PIL: seconds to wait for each reply (default 2)")
+    g.add_argument("--baud", type=int_in(300, 12_000_000), help=f"PIL baud rate (default {PIL_BAUD})")
+    g.add_argument("--pil-timeout", type=si_value("s"), metavar="S",
+                   help=f"PIL: seconds to wait for each reply (default {PIL_TIMEOUT_S:g})")
+
+
+PIL_BAUD, PIL_TIMEOUT_S = 115200, 2.0
 
 
 def check_pil_link_args(a) -> None:
+    """The serial-link options: refused without a PIL port (``a.pil`` of sil, ``a.port`` of
+    selftest), else their defaults filled in and the timeout's range checked."""
     import math
+    port = getattr(a, "pil", None) or getattr(a, "port", None)
+    given = [f for f, v in (("--baud", a.baud), ("--pil-timeout", a.pil_timeout)) if v is not None]
+    if given and not port:
+        raise UsageError(f"{', '.join(given)} appl{'ies' if len(given) == 1 else 'y'} to a PIL link only "
+                         f"(sil --pil PORT, selftest --targets pil --port PORT)")
+    a.baud = PIL_BAUD if a.baud is None else a.baud
+    a.pil_timeout = PIL_TIMEOUT_S if a.pil_timeout is None else a.pil_timeout
     if not (math.isfinite(a.pil_timeout) and 0.01 <= a.pil_timeout <= 60):
         raise UsageError(f"--pil-timeout must be in [0.01, 60] s, got {a.pil_timeout:g}")

@@ -6,8 +6,8 @@ import sys
 from pathlib import Path
 
 from ..errors import ConfigError
-from .common import (DEFAULT_CACHE, DEFAULT_FIRMWARE, UsageError, a_or_an, add_mpc_args, add_plant_args, int_in,
-                     mpc_options_from_args, plant_from_args, print_json, refuse_load_options, si_value)
+from .common import (DEFAULT_CACHE, DEFAULT_FIRMWARE, MPC_FLAGS, UsageError, a_or_an, add_mpc_args, add_plant_args,
+                     int_in, mpc_options_from_args, plant_from_args, print_json, refuse_load_options, si_value)
 
 PAPER_MARGIN = 2.0           # fixed-point ANN: declared input range = training range x margin
 HARDWARE_MARGIN = 1.5
@@ -35,11 +35,6 @@ def _hardware_spec(a, params):
     return hardware_spec_from(params, horizon=a.horizon, lambda_u=a.lambda_u, rated_R=a.rated_R, hidden=a.hidden,
                               dagger_rounds=a.dagger_rounds, seed=a.seed or 0, features=a.features,
                               max_fail=a.max_fail, epochs=a.epochs, targets=a.targets)
-
-
-# the FS-MPC options: (flag, MPCOptions field); an option left at MPCOptions' default was not given
-MPC_FLAGS = (("--delay-comp", "delay_comp"), ("--horizon", "horizon"), ("--measured-io", "measured_io"),
-             ("--lambda-u", "lambda_u"))
 
 
 def training_record(meta: dict) -> tuple:

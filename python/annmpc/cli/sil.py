@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from ..errors import ConfigError
-from ..fileio import jsonable, regenerate_hint
+from ..fileio import jsonable
 from .common import (UsageError, add_firmware_arg, add_pil_link_args, check_pil_link_args, int_in, print_json,
                      si_value)
 
@@ -176,9 +176,7 @@ def cmd_sil(a) -> int:
     realism = Realism(adc_bits=a.adc_bits, adc_v_fs=a.adc_v_fs, adc_i_fs=a.adc_i_fs, delay=bool(a.delay),
                       model_L=a.model_L, model_C=a.model_C)
     fw_dir = Path(a.firmware)
-    if not (fw_dir / "manifest.json").is_file():
-        raise ConfigError(f"no generated firmware in {fw_dir}: run {regenerate_hint(fw_dir)} first")
-    read_manifest(fw_dir)                       # one-line error if it is stale or corrupt
+    read_manifest(fw_dir)                       # one-line error if missing, a file, stale or corrupt
     fw = Firmware(fw_dir, model_path=a.model)
     # the firmware's own case by default: a network trained for decisions applied one period late
     # (the hardware profile) is verified with that delay, any other without it

@@ -18,6 +18,7 @@ from .common import (
     add_plant_args,
     firmware_model,
     int_in,
+    mpc_flags_given,
     mpc_options_from_args,
     plant_from_args,
     plant_overrides,
@@ -41,14 +42,14 @@ def cmd_simulate(a) -> int:
     params, load, case, case_t_end = plant_from_args(a, default_rotation=default_rotation, defaults=plant)
     if model is not None:
         _check_use(a, model, params, delay, where, case, load)
-    if taken and not a.json:
-        print(_taken_text(taken, source, rated), file=sys.stderr)
     t_end = a.t_end if a.t_end is not None else (case_t_end if case_t_end and case_t_end >= 0.11 else 0.14)
     if not (math.isfinite(t_end) and 0 < t_end <= 10.0):
         raise UsageError(f"--t-end must be in (0, 10] s, got {t_end:g}")
     if t_end < a.thd_start + 2.0 / params.f - 1e-12:
         raise UsageError(f"--t-end {t_end:g} s is shorter than the THD window "
                          f"({a.thd_start:g} s + 2 cycles = {a.thd_start + 2 / params.f:g} s)")
+    if taken and not a.json:                    # after every check: a refused run prints one line
+        print(_taken_text(taken, source, rated), file=sys.stderr)
     controller = controller(params) if callable(controller) and not hasattr(controller, "step") else controller
     t0 = time.perf_counter()
     res = sim.run(params, load, controller, t_end, computation_delay=delay, n_sub=a.n_sub,
@@ -98,6 +99,10 @@ def _make_controller(a):
     if not (a.model or a.firmware):
         raise UsageError("--controller ann needs --model model.json (see annmpc train) or --firmware DIR "
                          "(a folder annmpc firmware wrote)")
+    given = mpc_flags_given(a)
+    if given:
+        raise UsageError(f"{', '.join(given)}: FS-MPC option{'s apply' if len(given) > 1 else ' applies'} to "
+                         "--controller mpc only (the ANN imitates the expert it was trained on)")
     from ..control.ann import ANNController, load_model
     path, manifest = firmware_model(a.firmware) if a.firmware else (Path(a.model), None)
     model = load_model(path)

@@ -13,8 +13,29 @@ The weights are stored as annmpc stores them ((out, in), hence transB=1). ``x`` 
 feature vector in its ``features`` order: features that need memory (``<name>_prev``: the
 previous sample's measurements; ``sa/sb/sc_applied``: the switch states, 0 or 1, of the vector
 being applied, i.e. the previous decision) are the caller's to keep, as the generated C keeps
-them in its state. The metadata (``metadata_props``) records the features, the classes (switch
-states of logit 0..6), that rule, the scaling, the rotation, the profile and the model's sha256.
+them in its state.
+
+``metadata_props`` (ONNX keeps only strings: every value below is JSON unless said "text"):
+
+* ``features`` (names, in x's order), ``feature_sources`` ("in" | "prev" | "applied"),
+  ``feature_units`` ("A" | "V" | "0/1"), ``inputs`` (one object per x column: ``index``,
+  ``name``, ``source``, ``measurement`` (the base measurement, null for a switch state),
+  ``sample`` ("k", "k-1" or "applied"), ``unit``, ``meaning``), all derived from the model's
+  feature list through :mod:`annmpc.control.features`; ``units`` (text: the same, in one line);
+* ``state`` (text): which entries are the caller's state and how to fill them;
+* ``classes`` (switch states of logit 0..6), ``outputs``, ``dtype``, ``scaling``, ``activations``;
+* ``rotation``, ``profile`` (text: "paper" | "hardware" | "imported");
+* ``plant``: the plant the network declares it was trained for, one JSON object as model.json
+  holds it (``Ts`` s, ``L`` H, ``C`` F, ``Vdc`` V, ``f`` Hz, and when declared ``Vref`` V, its
+  rated reference amplitude, ``R_f`` ohm, ...), or ``null`` for a network that declares none (the
+  paper's, trained across plants); ``plant_units`` maps each numeric key to its unit;
+* ``computation_delay`` (``true`` | ``false``): whether the network was trained for decisions
+  applied one period late (the decision computed from the sample at k is applied from k+1);
+* ``expert``: the FS-MPC options that labelled its training data (``horizon``, ``delay_comp``,
+  ...) as model.json holds them, or ``null``;
+* ``use`` (text): the same three in one sentence (where the network is valid, when its decision
+  is applied);
+* ``annmpc.format``, ``annmpc.version``, ``annmpc.model_schema``, ``annmpc.model_sha256``.
 """
 from __future__ import annotations
 
@@ -27,6 +48,7 @@ from .. import __version__
 from ..control import features as feat
 from ..control.ann import CLASSES, SCHEMA, ANNModel, minmax_gain_offset
 from ..errors import ConfigError
+from ..physics.params import RANGES as PLANT_RANGES
 
 OPSET = 17
 IR_VERSION = 8
@@ -44,6 +66,74 @@ def require_onnx():
     return onnx
 
 
+# what each of the measurements is, by its name without the _alpha/_beta suffix (the names are
+# control.features.INPUT_NAMES; a name missing here fails the tests, not silently)
+_MEASURED = {"if": ("A", "filter inductor current"), "vc": ("V", "filter capacitor (output) voltage"),
+             "io": ("A", "output (load) current"), "vref": ("V", "voltage reference")}
+_SAMPLE = {"in": "k", "prev": "k-1", "applied": "applied"}
+
+
+def input_description(name: str) -> dict:
+    """One feature as the ONNX metadata's ``inputs`` describes it (unit and meaning from its
+    :func:`annmpc.control.features.source`)."""
+    kind, i = feat.source(name)
+    if kind == "applied":
+        leg = "abc"[i]
+        return {"name": name, "source": kind, "measurement": None, "sample": _SAMPLE[kind], "unit": "0/1",
+                "meaning": f"switch state S{leg} (0 or 1) of the vector being applied (the previous decision)"}
+    base = feat.INPUT_NAMES[i]
+    quantity, axis = base.rsplit("_", 1)
+    unit, what = _MEASURED[quantity]
+    when = "at sample k" if kind == "in" else "one sample earlier (k-1; zeros at the first sample)"
+    return {"name": name, "source": kind, "measurement": base, "sample": _SAMPLE[kind], "unit": unit,
+            "meaning": f"{what}, {axis} component [{unit}], {when}"}
+
+
+def inputs_meta(model: ANNModel) -> list:
+    return [{"index": j, **input_description(f)} for j, f in enumerate(model.features)]
+
+
+def _unit_summary(d) -> str:
+    units = {e["unit"] for e in d}
+    measured = [u for u in ("A", "V") if u in units]
+    parts = [f"SI ({', '.join(measured)})"] if measured else []
+    return "; ".join(parts + (["switch states 0/1"] if "0/1" in units else []))
+
+
+def units_text(model: ANNModel) -> str:
+    """One line: each x column's unit, in x's order."""
+    d = inputs_meta(model)
+    groups = [g for g, kind in (("measurements at sample k", "in"), ("measurements at k-1", "prev"),
+                                ("switch states of the vector being applied", "applied"))
+              if any(e["source"] == kind for e in d)]
+    return (f"{_unit_summary(d)}; the {model.inputs} features in the model's order ({', '.join(groups)}): "
+            + ", ".join(f"{e['name']} {e['unit']}" for e in d))
+
+
+def plant_units(plant) -> dict:
+    """The unit of each numeric field of a declared plant (SystemParams' own units)."""
+    return {k: PLANT_RANGES[k][3] for k in (plant or {}) if k in PLANT_RANGES}
+
+
+def use_rule(model: ANNModel) -> str:
+    """Where the network is valid and when its decision is applied, in one sentence."""
+    from ..physics.units import fmt_si
+    if model.plant:
+        units = plant_units(model.plant)
+        vals = ", ".join(f"{k} = {fmt_si(float(v), units[k])}" for k, v in model.plant.items() if k in units)
+        above = ", or above its rated Vref," if "Vref" in model.plant else ""
+        where = f"trained for one plant only ({vals}; metadata 'plant'): on another plant{above} regenerate it"
+    else:
+        where = "declares no plant (runs on the plants it was trained across)"
+    when = ("its decision from the sample at k is applied one period late, from k+1 (computation_delay)"
+            if model.computation_delay
+            else "trained for decisions applied at once, within the sample (computation_delay false)")
+    ex = model.expert
+    expert = "" if not ex else (f"; labelled by FS-MPC horizon {ex.get('horizon', 1)}, delay compensation "
+                                f"{'on' if ex.get('delay_comp', False) else 'off'}")
+    return f"{model.profile} network: {where}; {when}{expert}"
+
+
 def state_rule(model: ANNModel) -> str:
     parts = []
     if model.needs_prev:
@@ -59,14 +149,15 @@ def state_rule(model: ANNModel) -> str:
 def doc_string(model: ANNModel, outputs) -> str:
     acts = "-".join(L.activation for L in model.layers)
     return (f"annmpc ANN controller {model.shape_text} ({acts}): input x [batch, {model.inputs}] = the features "
-            f"{', '.join(model.features)} (SI units); x * x_gain + x_offset (mapminmax to [{model.y_min:g}, "
+            f"{', '.join(model.features)} ({_unit_summary(inputs_meta(model))}: each feature's unit in metadata "
+            f"'feature_units'); x * x_gain + x_offset (mapminmax to [{model.y_min:g}, "
             f"{model.y_max:g}]), then dense layers W a + b. Outputs: "
             + "; ".join({"logits": "logits [batch, 7], one per voltage vector (switch states "
                                    + ",".join(CLASSES) + ")",
                          "probabilities": "probabilities = softmax(logits) [batch, 7]",
                          "decision": "decision = argmax(logits) [batch] int64, the vector index the "
                                      "controller applies (first maximum wins)"}[o] for o in outputs)
-            + f". {state_rule(model)}.")
+            + f". {state_rule(model)}. {use_rule(model)}.")
 
 
 def resolve_outputs(outputs) -> tuple:
@@ -157,6 +248,9 @@ def metadata(model: ANNModel, outputs, dtype: str, model_sha256: str) -> dict:
         "annmpc.model_sha256": model_sha256,
         "features": json.dumps(list(model.features)),
         "feature_sources": json.dumps([feat.source(f)[0] for f in model.features]),
+        "feature_units": json.dumps([e["unit"] for e in inputs_meta(model)]),
+        "inputs": json.dumps(inputs_meta(model)),
+        "units": units_text(model),
         "state": state_rule(model),
         "classes": json.dumps(list(CLASSES)),
         "classes_meaning": "switch states [Sa Sb Sc] of the voltage vector of logit 0..6",
@@ -165,7 +259,10 @@ def metadata(model: ANNModel, outputs, dtype: str, model_sha256: str) -> dict:
                                "y_min": model.y_min, "y_max": model.y_max}),
         "activations": json.dumps([L.activation for L in model.layers]),
         "rotation": model.rotation, "profile": model.profile,
-        "units": "SI (A, V); the 8 measurements in the order of annmpc's controller inputs",
+        "plant": json.dumps(model.plant or None), "plant_units": json.dumps(plant_units(model.plant)),
+        "computation_delay": json.dumps(bool(model.computation_delay)),
+        "expert": json.dumps(model.expert or None),
+        "use": use_rule(model),
     }
 
 

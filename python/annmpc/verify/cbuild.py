@@ -44,6 +44,9 @@ def read_manifest(directory, *, check_files: bool = True) -> dict:
     against its sha256 (False: a folder whose C was edited for a port still gives its network)."""
     d = Path(directory)
     path = d / "manifest.json"
+    if d.exists() and not d.is_dir():
+        raise ConfigError(f"{d} is a file: a generated firmware folder is wanted (the folder `annmpc firmware` "
+                          f"writes, with manifest.json in it)")
     try:
         m = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:

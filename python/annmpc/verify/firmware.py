@@ -149,6 +149,20 @@ class Firmware:
         return ctx
 
     # ---- MPC C for a given plant
+    def _mpc_contexts(self, params: SystemParams, model_L=None, model_C=None) -> tuple:
+        """({name: ctx} of the MPC controllers for plant ``params`` and believed L/C, whether their
+        constants are the firmware's own: the same plain-data context = the same C)."""
+        from ..codegen import firmware as fwm
+        ctxs = {e["name"]: self.context(e["name"], params, model_L, model_C)
+                for e in self.manifest["controllers"] if e["kind"] == "fsmpc"}
+        same = all(_constants(_json_rt(fwm._json_safe_ctx(ctx))) == _constants(self.entry(n)["context"])
+                   for n, ctx in ctxs.items())
+        return ctxs, same
+
+    def uses_firmware_c(self, params: SystemParams, model_L=None, model_C=None) -> bool:
+        """Whether the MPC for this plant and believed L/C is the firmware's own C (no build)."""
+        return self._mpc_contexts(params, model_L, model_C)[1]
+
     def mpc_build(self, params: SystemParams, model_L=None, model_C=None):
         """(BuiltControllers, {name: ctx}, source) of the MPC controllers for plant ``params`` and
         believed L/C: the firmware's own build when their contexts equal the manifest's (same
@@ -159,21 +173,18 @@ class Firmware:
             return self._mpc_cache[key]
         from ..codegen import firmware as fwm
         from ..codegen.render import environment, render
-        env = environment()
-        names = [e["name"] for e in self.manifest["controllers"] if e["kind"] == "fsmpc"]
-        ctxs, files, entries = {}, {}, []
-        for name in names:
-            ctx = self.context(name, params, model_L, model_C)
-            ctxs[name] = ctx
-            e = dict(self.entry(name))
-            files[e["header"]] = render(env, "controller.h.j2", ctx)
-            files[e["sources"][0]] = render(env, fwm._template(ctx), ctx)
-            e.update(title=ctx["title"], ops=ctx["ops"], context=_json_rt(fwm._json_safe_ctx(ctx)))
-            entries.append(e)
-        # Same plain-data context as the firmware's = same constants: test the firmware's own C.
-        if all(_constants(e["context"]) == _constants(self.entry(e["name"])["context"]) for e in entries):
+        ctxs, same = self._mpc_contexts(params, model_L, model_C)
+        if same:
             out = (self.built, ctxs, "firmware")
         else:
+            env = environment()
+            files, entries = {}, []
+            for name, ctx in ctxs.items():
+                e = dict(self.entry(name))
+                files[e["header"]] = render(env, "controller.h.j2", ctx)
+                files[e["sources"][0]] = render(env, fwm._template(ctx), ctx)
+                e.update(title=ctx["title"], ops=ctx["ops"], context=_json_rt(fwm._json_safe_ctx(ctx)))
+                entries.append(e)
             for h in self.manifest.get("support_headers", fwm.SUPPORT_HEADERS):
                 files[h] = (self.dir / h).read_text(encoding="utf-8")
             man = {"schema": fwm.MANIFEST_SCHEMA, "generator": "annmpc", "generator_version": __version__,

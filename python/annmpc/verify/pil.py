@@ -92,8 +92,8 @@ def estimate_line(est: dict, detail: str, hint: str) -> str:
     n = est["exchanges"]
     line = (f"PIL link: {n:,} exchange{'s' if n != 1 else ''} ({detail}) of {span(est['request_bytes'])} B out "
             f"+ {span(est['reply_bytes'])} B back at {est['baud']} baud ({BITS_PER_BYTE} bits a byte, 8N1): "
-            f">= {duration(est['seconds'])} on the wire, a lower bound (the target's turnaround per exchange "
-            f"comes on top)")
+            f">= {duration(est['seconds'])} on the wire of a UART at that rate (a pty ignores the baud), a lower "
+            f"bound (the target's turnaround per exchange comes on top)")
     if est["seconds"] > LONG_LINK_S and hint:
         line += f"; to shorten it: {hint}"
     return line
@@ -312,19 +312,25 @@ class PILBackend:
         return PILController(self.link, built.entry(name))
 
 
-def _needs_regenerated(what: str) -> str:
-    return (f"{what}: this case's plant needs MPC C regenerated for it, which the target does not run; choose a "
-            f"case with the firmware's plant (e.g. RL) or regenerate the firmware")
+def _needs_regenerated(what: str, mismatch: bool = False) -> str:
+    if mismatch:
+        return (f"{what}: --model-L/--model-C need the MPC C regenerated for the believed L/C, which the target "
+                f"does not run: leave them out with --pil")
+    return (f"{what}: this case's plant is not the firmware's, so its MPC C would be regenerated, which the target "
+            f"does not run: run loads on the firmware's own plant with --loads (e.g. --loads \"rl=100,10m R=10\") "
+            f"or generate a firmware for that plant")
 
 
 def check_firmware_c(fw, cases, names, model_L=None, model_C=None) -> None:
-    """Refuse before any run (and before the link opens) a case whose plant needs the MPC C
-    regenerated, which the target does not run."""
+    """Refuse before any run (and before the link opens) a case whose MPC C would be regenerated
+    (another plant, or believed L/C), which the target does not run; nothing is built."""
     from .firmware import case_params
     mpc = [n for n in names if fw.entry(n)["kind"] == "fsmpc"]
     for case in cases if mpc else ():
-        if fw.mpc_build(case_params(fw, case, "fsmpc"), model_L, model_C)[2] != "firmware":
-            raise PILError(_needs_regenerated(f"{mpc[0]} on case {case.name}"))
+        params = case_params(fw, case, "fsmpc")
+        if not fw.uses_firmware_c(params, model_L, model_C):
+            mismatch = fw.uses_firmware_c(params)
+            raise PILError(_needs_regenerated(f"{mpc[0]} on case {case.name}", mismatch))
 
 
 def build_host_target(directory, exe, cc: str | None = None) -> Path:
