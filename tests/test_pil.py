@@ -133,7 +133,7 @@ def test_pil_selftest_over_the_link(kit, pty_target):
     rep = run_cli("selftest", "--firmware", kit[0], "--targets", "pil", "--port", pty_target.port, "--json")
     import json
     r = json.loads(rep.stdout)
-    assert r["mismatches"] == 0 and {x["target"] for x in r["results"]} == {"host"}
+    assert r["mismatches"] == 0 and {x["target"] for x in r["results"]} == {"pil:host"}
     assert all(x["steps"] == 60 and x["unit"] == "ns" for x in r["results"])
     # the link-time estimate: one SELFTEST exchange, 7 bytes out, a count + 7 u32 per controller back
     line = rep.stderr.strip()

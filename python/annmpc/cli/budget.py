@@ -52,7 +52,8 @@ def cmd_budget(a) -> int:
     from ..report import budget
     from ..report import measured as meas
     from ..report.budget_report import chart, check_mark, label, render_markdown
-    out = check_out_dir(a.out if a.out is not None else default_out(a.firmware), "--out")
+    out = check_out_dir(a.out if a.out is not None else default_out(a.firmware),
+                        "--out" if a.out is not None else "the default --out (relative to this directory)")
     inputs = [("--measured", a.measured), ("--target", budget.target_path(a.target))]
     for name in OUTPUT_FILES:
         check_out_file(out / name, inputs=inputs)

@@ -88,8 +88,35 @@ def cmd_selftest(a) -> int:
     return 0 if rep["mismatches"] == 0 and rep["all_ran"] else 1
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the signal lands so that pil-host leaves as on Ctrl-C (the target
+    process stopped, the pty closed, the build folder removed); exit status 143 (128 + SIGTERM)."""
+
+
+EXIT_SIGTERM = 128 + 15
+
+
+def _on_sigterm(signum, frame):
+    import signal
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)        # one is enough: a second must not cut the cleanup short
+    raise _Terminated()
+
+
 def cmd_pil_host(a) -> int:
-    """Build the host PIL target and serve it on a new pty until interrupted."""
+    """Build the host PIL target and serve it on a new pty until interrupted: Ctrl-C exits 0 once
+    serving (130 during the build, as any command), SIGTERM 143 at any point; either way the
+    target process is stopped and the annmpc-pil-* build folder removed."""
+    import signal
+    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return _serve_pil_host(a)
+    except _Terminated:
+        return EXIT_SIGTERM
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _serve_pil_host(a) -> int:
     import os
     import subprocess
     import tempfile
@@ -99,17 +126,29 @@ def cmd_pil_host(a) -> int:
     with tempfile.TemporaryDirectory(prefix="annmpc-pil-") as tmp:
         exe = build_host_target(a.firmware, Path(tmp) / "annmpc_pil_target")
         master, slave = os.openpty()
-        tty.setraw(slave)
-        proc = subprocess.Popen([str(exe)], stdin=master, stdout=master)
-        os.close(master)
-        print(f"PIL target (host build of {a.firmware}/annmpc_pil_target.c) on {os.ttyname(slave)}; "
-              f"Ctrl-C stops it", flush=True)
+        proc = None
         try:
+            tty.setraw(slave)
+            proc = subprocess.Popen([str(exe)], stdin=master, stdout=master)
+            os.close(master)
+            master = None
+            print(f"PIL target (host build of {a.firmware}/annmpc_pil_target.c) on {os.ttyname(slave)}; "
+                  f"Ctrl-C stops it", flush=True)
             proc.wait()
+        except _Terminated:
+            raise                                           # cmd_pil_host: exit 143, after the cleanup below
         except KeyboardInterrupt:
-            proc.terminate()
-            proc.wait()
+            pass                                            # Ctrl-C: exit 0
         finally:
+            if master is not None:
+                os.close(master)
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
             os.close(slave)
     return 0
 
@@ -133,7 +172,8 @@ def register(sub) -> None:
     h = sub.add_parser("pil-host", help="serve the PIL target's host build on a new pseudo-terminal",
                        description="Compile annmpc_pil_target.c for this machine (byte I/O on stdin/stdout) and "
                                    "serve it on a new pty, whose name is printed: point `annmpc sil --pil` or "
-                                   "`annmpc selftest --targets pil --port` at it. Ctrl-C stops it.")
+                                   "`annmpc selftest --targets pil --port` at it. Ctrl-C (exit 0) or SIGTERM (exit "
+                                   "143) stops it and removes its build folder.")
     add_firmware_arg(h)
     h.set_defaults(func=cmd_pil_host)
 

@@ -2,7 +2,8 @@
 
 FILE.json is the self-test's report (schema ``annmpc.selftest/1``, what ``annmpc selftest
 --json`` / ``--out`` writes; on a board: ``annmpc selftest --targets pil --port PORT``, whose
-target is the name the PIL target reports, "f28335" for the SCI-A build). Its ``results`` rows
+target is "pil:" and the name the PIL target reports, "pil:f28335" for the SCI-A build; a file
+of before Dec 2026 says "f28335"). Its ``results`` rows
 hold, per controller and target, the ``steps`` run, the ``mismatches`` against the golden
 vectors, the ``unit`` of the cycle hook (``cycles``, ``ns``, ``instructions``, ``ticks``) and
 ``per_step`` {min, mean, max}. Only rows of the budget's own target measured in ``cycles`` can be
@@ -94,7 +95,7 @@ def merge_measured(data: dict, measured: dict, source: str = "", firmware_sha256
         why = None
         if r is None:
             why = "not a controller of this firmware"
-        elif m["target"].lower() != target:
+        elif m["target"].lower().removeprefix("pil:") != target:     # a board's rows: pil:<its name>
             why = f"measured on {m['target']} ({m['unit']}), not the budget's target {target}"
         elif m["unit"] != "cycles":
             why = f"unit {m['unit']}, not CPU cycles"

@@ -304,7 +304,8 @@ class PILBackend:
 
     def __init__(self, link: PILLink, fw):
         self.link, self.fw = link, fw
-        self.target = f"pil:{link.target}"
+        from .selftest import pil_label
+        self.target = pil_label(link.target)
 
     def __call__(self, built, name: str) -> PILController:
         if Path(built.directory).resolve() != Path(self.fw.dir).resolve():

@@ -13,7 +13,10 @@ Targets:
   emits none for -mcpu=cortex-m4 (an FMA would also be covered by the bound: it removes a
   rounding).
 * ``pil``: the self-test run by the PIL target over a serial link (verify.pil): whatever the
-  target's hook measures (CPU cycles on the F28335).
+  target's hook measures (CPU cycles on the F28335). Its rows are labelled ``pil:<name>``, the
+  name the target reports in its handshake (``pil:host`` for `annmpc pil-host`, ``pil:f28335``
+  for the SCI-A build), as `annmpc sil --pil` labels its rows: a ``host`` row is always this
+  machine's own build, so ``--targets host,pil`` against `annmpc pil-host` stays two sets.
 
 The JSON (schema ``annmpc.selftest/1``) is also what ``annmpc budget --measured`` reads.
 """
@@ -116,6 +119,11 @@ def run_m4(m: dict, d: Path, work: Path) -> tuple:
                   "note": "emulated (unicorn): DWT_CYCCNT reads count instructions, not cycles"}
 
 
+def pil_label(name) -> str:
+    """The ``target`` of a PIL row: ``pil:`` + the name the target reports (verify.pil.PILBackend's)."""
+    return f"pil:{name}"
+
+
 def run_selftest(directory, targets=("host", "cortex-m4"), *, pil=None, work=None) -> dict:
     """The report of ``annmpc selftest``; ``pil``: an open verify.pil.PILLink for target "pil"."""
     m, d = kit(directory)
@@ -133,6 +141,7 @@ def run_selftest(directory, targets=("host", "cortex-m4"), *, pil=None, work=Non
                     if pil is None:
                         raise ConfigError("target pil needs a serial port (--port)")
                     r, i = pil.selftest(m)
+                    r = [{**x, "target": pil_label(pil.target)} for x in r]
                 else:
                     raise ConfigError(f"unknown target {t!r} (have: {', '.join(TARGETS)})")
             except MeasureError as e:
