@@ -228,7 +228,8 @@ def test_closed_port_and_missing_port(kit):
         link.close()
     finally:
         t.close()
-    _one_line_error(lambda: _open(kit, "/dev/nonexistent-annmpc-port"), "cannot open serial port")
+    msg = _one_line_error(lambda: _open(kit, "/dev/nonexistent-annmpc-port"), "cannot open serial port")
+    assert msg.count("nonexistent-annmpc-port") == 1 and msg.endswith("No such file or directory"), msg
     r = run_cli("sil", "--firmware", kit[0], "--pil", "/dev/nonexistent-annmpc-port", "--cases", "RL",
                 "--no-progress", check=False)
     assert r.returncode == 2 and "cannot open serial port" in r.stderr and len(r.stderr.strip().splitlines()) == 1

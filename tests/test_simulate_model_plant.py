@@ -141,7 +141,7 @@ def test_firmware_whose_model_json_was_replaced_is_refused(tmp_path, hw_firmware
     shutil.copytree(hw_firmware, d)
     random_model(9).save(d / "model.json")
     one_line_error(run_cli("simulate", "--firmware", d, check=False), "is not the model", "was generated from "
-                    "(sha256 differs)", "regenerate with `annmpc firmware --out")
+                    "(sha256 differs)", "restore it, pass the right --model, or generate a new folder")
 
 
 @pytest.mark.parametrize("args, needles", [
@@ -235,3 +235,18 @@ def test_ann_run_refusals_are_one_line(hw_model, tmp_path, args, needles):
     p = run_cli("simulate", "--model", hw_model, *args, "--save", tmp_path / "w.npz", check=False)
     one_line_error(p, *needles)
     assert not list(tmp_path.iterdir())
+
+
+def test_a_declared_filter_resistance_is_compared_too(tmp_path):
+    """R_f (0 for annmpc's trained networks) is part of the plant a network declares: another
+    --R-f is refused, a plant that does not declare it accepts any."""
+    m = _hardware_model()
+    m.plant = {**PLANT, "R_f": 0.0}
+    path = tmp_path / "rf.json"
+    m.check().save(path)
+    one_line_error(run_cli("simulate", "--model", path, "--R-f", "0.1", *SHORT, check=False),
+                   "trained for R_f = 0 ohm, not 100 mohm")
+    assert _sim("--model", path, *SHORT)["params"]["R_f"] == 0.0
+    m.plant = dict(PLANT)
+    m.check().save(path)
+    assert _sim("--model", path, "--R-f", "0.1", *SHORT)["params"]["R_f"] == pytest.approx(0.1)

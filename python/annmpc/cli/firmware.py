@@ -146,7 +146,7 @@ def cmd_firmware(a) -> int:
         return 0
     print(f"wrote {len(manifest['files']) + 1} files to {a.out}/ (manifest.json lists them)")
     print(f"  plant: Ts = {params.Ts * 1e6:g} us, L = {params.L * 1e3:g} mH, C = {params.C * 1e6:g} uF, "
-          f"Vdc = {params.Vdc:g} V; model {mpath} ({model.shape_text}, {model.profile} profile"
+          f"Vdc = {params.Vdc:g} V, Vref = {params.Vref:g} V{' (rated)' if model.plant else ''}; model {mpath} ({model.shape_text}, {model.profile} profile"
           + (f", test accuracy {test_acc:.4f} against its expert" if test_acc is not None else "") + ")")
     wn = max(len(c["name"]) for c in manifest["controllers"])
     wt = max(len(c["title"]) for c in manifest["controllers"])      # the columns fit the longest title

@@ -86,7 +86,7 @@ def print_table(report: dict, out=sys.stdout) -> None:
               f"Vref on {sum(v1.values())}/{len(v1)}", file=out)
         for r in ann:
             print(f"  {_short(r['controller']):<8} {r['case']:<22} THD C {r['thd_c']:.3f} %  expert "
-                  f"{r['thd_expert']:.3f} %  ratio {r['thd_c_over_expert']:.2f}  V1/Vref {r['v1_c_ratio']:.3f}",
+                  f"{r['thd_expert']:.3f} %  ratio {r['thd_c_over_expert']:.3f}  V1/Vref {r['v1_c_ratio']:.3f}",
                   file=out)
     W = sorted({r["thd_windows"] for r in rows})
     first = a.get("thd_fixed_first_window_within_10pct") or {}

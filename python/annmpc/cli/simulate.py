@@ -63,9 +63,10 @@ def cmd_simulate(a) -> int:
         _save_npz(a.save, res, out)
     if a.plot:
         from ..report.plots import waveforms
-        title = (f"{ctrl_info['name']} | {case + ': ' if case else ''}{describe_load(load)} | Ts={params.Ts * 1e6:g} us, "
-                 f"L={params.L * 1e3:g} mH, C={params.C * 1e6:g} uF, Vdc={params.Vdc:g} V, "
-                 f"THD={out['thd_percent']:.2f} %")
+        title = (f"{ctrl_info['name']} | {case + ': ' if case else ''}load {describe_load(load)} | "
+                 f"Ts = {params.Ts * 1e6:g} us, filter L = {params.L * 1e3:g} mH, C = {params.C * 1e6:g} uF | "
+                 f"Vdc = {params.Vdc:g} V, Vref = {params.Vref:g} V | THD = {out['thd_percent']:.2f} %"
+                 + (" | decisions applied one period late" if delay else ""))
         waveforms(res, a.plot, title=title, thd_start=a.thd_start)     # the window the THD is computed on
     if a.json:
         print_json(out)
@@ -77,6 +78,9 @@ def cmd_simulate(a) -> int:
         print(f"  THD {out['thd_percent']:.3f} %   TD {out['td_percent']:.3f} %   V1 {out['v1_peak_V']:.2f} V peak   "
               f"settling {'never' if not math.isfinite(st) else f'{st * 1e3:.2f} ms'}   "
               f"f_sw {out['f_sw_avg_Hz'] / 1e3:.2f} kHz   ({out['samples']} steps in {wall:.2f} s)")
+        if math.isfinite(st) and st > 0.9 * t_end:
+            print(f"  (settled {1e3 * (t_end - st):.2f} ms before the run ends: the 5 % band may be left again "
+                  f"later; a longer --t-end tells)")
         for what, path in (("waveforms", a.save), ("plot", a.plot)):
             if path:
                 print(f"  {what}: {path}")
@@ -154,11 +158,11 @@ def _from_model(a, model, where, fw_plant=None) -> tuple:
 def _check_use(a, model, params, delay, where, case, load) -> None:
     """control.ann.check_use; a --case on another plant than the network's is told how to run its
     load on the network's plant."""
-    from ..control.ann import PLANT_KEYS, check_use, plant_mismatch
+    from ..control.ann import PLANT_UNITS, check_use, plant_mismatch
     from ..physics.units import fmt_si
     key = plant_mismatch(model.plant, params) if (case and model.plant) else None
     if key is not None and key not in plant_overrides(a):
-        unit = dict(PLANT_KEYS)[key]
+        unit = PLANT_UNITS[key]
         raise UsageError(f"{where}: the network was trained for {key} = {fmt_si(float(model.plant[key]), unit)}, "
                          f"--case {case} is at {fmt_si(float(getattr(params, key)), unit)}: for its load on the "
                          f"network's plant give {_load_options(load)} instead of --case")

@@ -420,15 +420,22 @@ class ANNController:
 
 # ------------------------------------------------------------------ using a model where it belongs
 PLANT_KEYS = (("Ts", "s"), ("L", "H"), ("C", "F"), ("Vdc", "V"), ("f", "Hz"))
+# compared too when the plant declares them (R_f, the filter's series resistance, may be 0)
+OPTIONAL_PLANT_KEYS = (("R_f", "ohm"),)
+PLANT_UNITS = dict(PLANT_KEYS + OPTIONAL_PLANT_KEYS)
 
 
 def plant_mismatch(declared: dict, actual) -> str | None:
-    """The first PLANT_KEYS entry on which ``actual`` (a dict, or SystemParams) differs from the
-    plant a network declares (relative 1e-9), or None. A key ``actual`` lacks counts as equal."""
+    """The first PLANT_KEYS entry (then OPTIONAL_PLANT_KEYS' the plant declares) on which
+    ``actual`` (a dict, or SystemParams) differs from the plant a network declares (relative 1e-9,
+    absolute 1e-12 about 0), or None. A key ``actual`` lacks counts as equal."""
     get = actual.get if isinstance(actual, dict) else (lambda k, d: getattr(actual, k, d))
-    for key, _unit in PLANT_KEYS:
+    keys = [k for k, _u in PLANT_KEYS] + [k for k, _u in OPTIONAL_PLANT_KEYS
+                                          if isinstance(declared.get(k), (int, float))
+                                          and not isinstance(declared.get(k), bool)]
+    for key in keys:
         want, got = float(declared[key]), float(get(key, declared[key]))
-        if abs(want - got) > 1e-9 * max(abs(want), 1e-30):
+        if abs(want - got) > max(1e-9 * abs(want), 1e-12):
             return key
     return None
 
@@ -444,7 +451,7 @@ def check_use(model: ANNModel, params=None, *, computation_delay: bool | None = 
     if params is not None and model.plant:
         key = plant_mismatch(model.plant, params)
         if key is not None:
-            unit = dict(PLANT_KEYS)[key]
+            unit = PLANT_UNITS[key]
             raise ConfigError(f"{what}the network was trained for {key} = {fmt_si(float(model.plant[key]), unit)}, "
                               f"not {fmt_si(float(getattr(params, key)), unit)} (a {model.profile} network runs on "
                               f"its own plant: regenerate it for this one)")

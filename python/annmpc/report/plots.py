@@ -44,9 +44,10 @@ def waveforms(res, path, *, cycles: float = 2.0, title: str = "", overlay=None, 
     vc, vr, io, i_f = res.phase("vc"), res.phase("vref"), res.phase("io"), res.phase("if")
     for k, name in enumerate("abc"):
         axes[0].plot(t_ms, vc[k][m], color=colors[k], lw=1.0, label=f"v_c{name}")
-        axes[0].plot(t_ms, vr[k][m], color="k", lw=0.7, ls="--", label="v*_c" if k == 0 else None)
         axes[1].plot(t_ms, io[k][m], color=colors[k], lw=1.0, label=f"i_o{name}")
         axes[2].plot(t_ms, i_f[k][m], color=colors[k], lw=0.8, label=f"i_f{name}")
+    for k in range(3):                           # the references after the phases: one legend entry
+        axes[0].plot(t_ms, vr[k][m], color="k", lw=0.7, ls="--", label="reference v*_c" if k == 0 else None)
     if overlay is not None:
         mo = (overlay.t_fine >= t0 - 1e-12) & (overlay.t_fine <= t1 + 1e-12)
         axes[0].plot(overlay.t_fine[mo] * 1e3, overlay.phase("vc")[0][mo], color="m", lw=0.8, ls=":",

@@ -49,8 +49,8 @@ def check_model_file(path, directory, manifest: dict) -> None:
     model = manifest.get("model") if isinstance(manifest.get("model"), dict) else {}
     want = model.get("sha256")
     if want and hashlib.sha256(Path(path).read_bytes()).hexdigest() != want:
-        raise ConfigError(f"{path} is not the model {directory} was generated from (sha256 differs): "
-                          f"regenerate with {regenerate_hint(directory)} or pass the right --model")
+        raise ConfigError(f"{path} is not the model {directory} was generated from (sha256 differs): restore "
+                          f"it, pass the right --model, or generate a new folder (an edited folder is not replaced)")
 
 
 class Firmware:

@@ -119,7 +119,9 @@ class PILLink:
         try:
             ser = serial.Serial(port, baud, timeout=timeout, write_timeout=timeout)
         except (serial.SerialException, OSError, ValueError) as e:
-            raise PILError(f"cannot open serial port {port}: {_first_line(e)}") from None
+            import os             # pyserial repeats the port and errno in its message: the errno's text suffices
+            why = os.strerror(e.errno) if isinstance(getattr(e, "errno", None), int) else _first_line(e)
+            raise PILError(f"cannot open serial port {port}: {why}") from None
         link = cls(ser, port, manifest, timeout)
         try:
             link.resync()
