@@ -250,3 +250,11 @@ def test_a_declared_filter_resistance_is_compared_too(tmp_path):
     m.plant = dict(PLANT)
     m.check().save(path)
     assert _sim("--model", path, "--R-f", "0.1", *SHORT)["params"]["R_f"] == pytest.approx(0.1)
+
+
+def test_a_case_whose_load_is_replaced_says_so():
+    out = _sim("--case", "RL", "--load", "resistive", "--t-end", "0.11")
+    assert out["case"] == "RL" and out["case_load_replaced"] is True and out["load"]["kind"] == "resistive"
+    p = run_cli("simulate", "--case", "RL", "--load", "resistive", "--t-end", "0.11")
+    assert p.stdout.startswith("mpc: RL's plant, R = 100 ohm;"), p.stdout
+    assert _sim("--case", "RL", "--t-end", "0.11")["case_load_replaced"] is False

@@ -56,14 +56,16 @@ def cmd_simulate(a) -> int:
                   progress=_progress_bar(sim.n_samples(params, t_end), a.json))
     wall = time.perf_counter() - t0
     out = sim.summary(res, thd_start=a.thd_start)
-    out.update({"controller": ctrl_info, "case": case, "params": params.to_dict(), "load": load_to_dict(load),
+    load_given = bool(case) and any(getattr(a, dest, None) is not None for _f, dest in LOAD_OPTIONS)
+    shown = f"{case}'s plant" if load_given else case       # the case's load replaced by the load options
+    out.update({"controller": ctrl_info, "case": case, "case_load_replaced": load_given, "params": params.to_dict(), "load": load_to_dict(load),
                 "t_end_s": t_end, "computation_delay": delay, "from_model": taken, "samples": int(len(res.t)),
                 "wall_s": wall})
     if a.save:
         _save_npz(a.save, res, out)
     if a.plot:
         from ..report.plots import waveforms
-        title = (f"{ctrl_info['name']} | {case + ': ' if case else ''}load {describe_load(load)} | "
+        title = (f"{ctrl_info['name']} | {shown + ': ' if shown else ''}load {describe_load(load)} | "
                  f"Ts = {params.Ts * 1e6:g} us, filter L = {params.L * 1e3:g} mH, C = {params.C * 1e6:g} uF | "
                  f"Vdc = {params.Vdc:g} V, Vref = {params.Vref:g} V | THD = {out['thd_percent']:.2f} %"
                  + (" | decisions applied one period late" if delay else ""))
@@ -71,7 +73,7 @@ def cmd_simulate(a) -> int:
     if a.json:
         print_json(out)
     else:
-        print(f"{ctrl_info['name']}: {case + ', ' if case else ''}{describe_load(load)}; "
+        print(f"{ctrl_info['name']}: {shown + ', ' if shown else ''}{describe_load(load)}; "
               f"Ts = {params.Ts * 1e6:g} us, L = {params.L * 1e3:g} mH, C = {params.C * 1e6:g} uF, "
               f"Vdc = {params.Vdc:g} V, Vref = {params.Vref:g} V")
         st = out["settling_time_s"]
