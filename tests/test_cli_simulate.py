@@ -68,3 +68,13 @@ def test_verify_expert_json(paper_dataset):
 def test_verify_expert_bad_dir(tmp_path):
     p = run_cli("verify-expert", "--paper-dataset", tmp_path, check=False)
     assert p.returncode == 2 and "not the paper dataset" in p.stderr
+
+
+def test_verify_expert_names_columns_both_ways(paper_dataset):
+    """A disagreement's column is given counting from 0 (as --json) and as MATLAB counts (from 1)."""
+    args = ("verify-expert", "--paper-dataset", paper_dataset, "--lambda-u", "100")
+    first = {r["sample"]: r["first_disagreement"] for r in json.loads(run_cli(*args, "--json").stdout)["per_sample"]}
+    text = run_cli(*args).stdout
+    k = first[70]
+    assert k is not None and f"sample 70: " in text
+    assert f"first difference at column {k}, counting from 0: MATLAB's column {k + 1})" in text

@@ -225,19 +225,27 @@ def cmd_verify_expert(a) -> int:
     from ..control.mpc import label_features
     from ..learn.paperdata import N_PAPER_SAMPLES, check_dir, load_sample
     from ..physics.conditions import TRAINING
+    from ..progress import bar as progress_bar
     check_dir(a.paper_dataset)
     opts = mpc_options_from_args(a)
     per = []
     cols = agree = 0
-    for i in range(1, N_PAPER_SAMPLES + 1):
-        X, _t, y = load_sample(a.paper_dataset, i)
-        lab = label_features(X, TRAINING[f"T{i}"].params, opts)
-        m = int(np.sum(lab == y))
-        first = np.flatnonzero(lab != y)
-        per.append({"sample": i, "columns": int(len(y)), "agree": m,
-                    "first_disagreement": int(first[0]) if len(first) else None})
-        cols += len(y)
-        agree += m
+    bar = None if a.json else progress_bar(N_PAPER_SAMPLES, "verify-expert", "sample")
+    try:
+        for i in range(1, N_PAPER_SAMPLES + 1):
+            X, _t, y = load_sample(a.paper_dataset, i)
+            lab = label_features(X, TRAINING[f"T{i}"].params, opts)
+            m = int(np.sum(lab == y))
+            first = np.flatnonzero(lab != y)
+            per.append({"sample": i, "columns": int(len(y)), "agree": m,
+                        "first_disagreement": int(first[0]) if len(first) else None})
+            cols += len(y)
+            agree += m
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
     out = {"columns": cols, "agree": agree, "agreement": agree / cols, "options": opts.to_dict(), "per_sample": per}
     if a.json:
         print_json(out)
@@ -245,7 +253,7 @@ def cmd_verify_expert(a) -> int:
         for r in per:
             if r["agree"] != r["columns"]:
                 print(f"  sample {r['sample']}: {r['agree']}/{r['columns']} (first difference at column "
-                      f"{r['first_disagreement']})")
+                      f"{r['first_disagreement']}, counting from 0: MATLAB's column {r['first_disagreement'] + 1})")
         print(f"expert labels agree on {agree} of {cols} columns ({100.0 * agree / cols:.3f} %)")
     return 0
 
