@@ -75,6 +75,7 @@ def test_dataset_human_output(tmp_path, capsys):
     conds.write_text(json.dumps([{"name": "x", "t_end": 0.005, "load": {"kind": "open"}}]))
     rc, out, _ = _main(capsys, "dataset", "--conditions", conds, "--delay-features", "--out", tmp_path / "x.npz")
     assert rc == 0 and "x 16 features" in out and "class shares" in out and "sha256" in out
+    assert " from 1 condition (annmpc)" in out, out
 
 
 @pytest.mark.parametrize("args, message", [
@@ -84,7 +85,8 @@ def test_dataset_human_output(tmp_path, capsys):
     (("--conditions", "MISSING"), "cannot read"),
     (("--out", "data.csv"), "must end in .npz"),
     (("--workers", "-1"), "--workers"),
-    (("--paper-dataset", "NOWHERE"), "not the paper dataset"),
+    (("--paper-dataset", "NOWHERE"), "does not exist"),
+    (("--paper-dataset", "DIR"), "is not the paper dataset"),
     (("--only", "50"), "invalid choice"),
 ])
 def test_dataset_usage_errors(tmp_path, capsys, args, message):
@@ -114,6 +116,12 @@ def test_dataset_usage_errors(tmp_path, capsys, args, message):
     (("--sigma", "0"), "argument --sigma: must be finite and > 0"),
     (("--optimizer", "adam", "--lr", "0"), "argument --lr: must be finite and > 0"),
     (("--min-grad", "inf"), "argument --min-grad: must be finite and >= 0, got 'inf'"),
+    (("--lambda", "0"), "argument --lambda: must be finite and > 0, got '0'"),
+    (("--optimizer", "adam", "--sigma", "1e-4"), "--sigma applies to --optimizer scg, not adam"),
+    (("--optimizer", "lbfgs", "--sigma", "1e-4"), "--sigma applies to --optimizer scg, not lbfgs"),
+    (("--optimizer", "adam", "--lambda", "1e-6"), "--lambda applies to --optimizer scg, not adam"),
+    (("--optimizer", "lbfgs", "--lambda", "1e-6"), "--lambda applies to --optimizer scg, not lbfgs"),
+    (("--optimizer", "adam", "--min-grad", "0"), "--min-grad applies to --optimizer scg|lbfgs, not adam"),
 ])
 def test_train_usage_errors(tmp_path, capsys, args, message):
     rc, _, err = _main(capsys, "train", "--dataset", tmp_path / "none.npz", *args)
@@ -195,6 +203,34 @@ def test_help_mentions_the_options():
                        ("train", ("--hidden", "--optimizer", "--max-fail", "--plot", "--seed"))):
         p = run_cli(cmd, "--help")
         assert all(w in p.stdout for w in words)
+
+
+def test_help_points_to_files_that_exist(capsys):
+    """The dataset help names the README section that defines the feature order (there is no DESIGN.md)."""
+    from conftest import ROOT
+    rc, out, _ = _main(capsys, "dataset", "--help")
+    flat = " ".join(out.split())
+    assert rc == 0 and "DESIGN.md" not in flat and "README.md, section Conventions" in flat
+    assert not (ROOT / "DESIGN.md").exists()
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    conventions = readme.split("\n## Conventions\n", 1)[1].split("\n## ", 1)[0]
+    assert "if_alpha, if_beta, vc_alpha, vc_beta, io_alpha, io_beta, vref_alpha, vref_beta" in conventions
+
+
+def test_train_help_gives_scg_ranges(capsys):
+    rc, out, _ = _main(capsys, "train", "--help")
+    flat = " ".join(out.split())
+    assert "SCG lambda (> 0;" in flat and "SCG sigma (> 0;" in flat
+
+
+@pytest.mark.parametrize("args", [("--optimizer", "adam", "--lr", "1e-3", "--batch-size", "64"),
+                                  ("--optimizer", "lbfgs", "--lr", "0.5", "--min-grad", "1e-5"),
+                                  ("--sigma", "1e-4", "--lambda", "1e-6", "--min-grad", "1e-5")])
+def test_train_accepts_each_optimizers_own_options(tmp_path, capsys, args):
+    """The refusals above stop exactly the options of other optimisers: these get to the dataset."""
+    rc, _, err = _main(capsys, "train", "--dataset", tmp_path / "none.npz", *args, "--out", tmp_path / "m.json")
+    _one_line_error(rc, err)
+    assert "not found" in err
 
 
 def test_train_on_the_paper_dataset_reaches_the_accuracy_goal(paper_dataset, tmp_path):

@@ -40,6 +40,41 @@ def test_split_is_a_seeded_partition():
         split_indices(2, 0)
 
 
+@pytest.mark.parametrize("n", [0, 1, 3, 4, 5])
+def test_split_refuses_too_few_samples_and_says_how_many(n):
+    """3..5 samples used to give an empty validation split (NaN metrics, NaN in model.json)."""
+    with pytest.raises(ConfigError, match=f"has {n} sample.*need at least 6"):
+        split_indices(n, 0)
+
+
+def test_every_split_part_is_non_empty_from_6_samples():
+    for n in range(6, 400):
+        assert all(len(p) > 0 for p in split_indices(n, 0)), n
+
+
+def test_train_refuses_an_explicit_split_with_an_empty_part(tiny):
+    n = len(tiny.y)
+    with pytest.raises(ConfigError, match="empty part"):
+        train(tiny, TrainConfig(hidden=2, epochs=1), split=(np.arange(n - 1), np.array([], int), np.array([n - 1])))
+
+
+@pytest.mark.parametrize("where", ["weight", "metric"])
+def test_model_writer_refuses_non_finite_numbers(tmp_path, where):
+    from annmpc.control.ann import ANNModel
+    rng = np.random.default_rng(0)
+    m = ANNModel.mlp(rng.normal(size=(3, 8)), rng.normal(size=3), rng.normal(size=(7, 3)), rng.normal(size=7),
+                     -np.ones(8), np.ones(8))
+    m.meta = {"training": {"metrics": {"val_accuracy": 0.5}}}
+    if where == "weight":
+        m.layers[1].W[4, 2] = np.inf
+    else:
+        m.meta["training"]["metrics"]["val_accuracy"] = math.nan
+    with pytest.raises(ConfigError, match="non-finite") as e:
+        m.save(tmp_path / "m.json")
+    assert ("weights.layers[1].W[4][2]" if where == "weight" else "training.metrics.val_accuracy") in str(e.value)
+    assert not (tmp_path / "m.json").exists()
+
+
 def test_nguyen_widrow_like_initnw():
     W1, b1, W2, b2 = nguyen_widrow(np.random.default_rng(3), 15, 8)
     mag = 2 * 0.7 * 15 ** (1 / 8)                   # 0.7 S^(1/R), scaled to tansig's [-2, 2]
@@ -305,7 +340,8 @@ def test_confusion_matrix_rows_are_true_classes():
 
 
 @pytest.mark.parametrize("kw", [{"optimizer": "sgd"}, {"hidden": 0}, {"epochs": -1}, {"max_fail": 0},
-                                {"lr": -1.0}, {"seed": -3}, {"threads": 0}, {"sigma": 0.0}])
+                                {"lr": -1.0}, {"seed": -3}, {"threads": 0}, {"sigma": 0.0}, {"lambda_": 0.0},
+                                {"min_grad": -1.0}])
 def test_bad_config(kw):
     with pytest.raises(ConfigError):
         TrainConfig(**kw)

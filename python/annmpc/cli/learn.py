@@ -3,11 +3,19 @@ from __future__ import annotations
 
 import time
 
+import os
+from pathlib import Path
+
 from .common import UsageError, comma_list, int_in, print_json, si_value
 
 
 def _progress_enabled(a) -> bool:
     return not a.json
+
+
+def _count(n: int, noun: str) -> str:
+    """"1 condition", "70 conditions", "1,234 samples"."""
+    return f"{n:,} {noun}{'' if n == 1 else 's'}"
 
 
 # ---------------------------------------------------------------------------- dataset
@@ -39,8 +47,8 @@ def cmd_dataset(a) -> int:
         print_json({**summary, "summary_path": str(summary_path)})
     else:
         shares = "  ".join(f"{c}:{100 * s:.1f}%" for c, s in zip(dsm.CLASSES, summary["class_shares"]))
-        print(f"{out}: {ds.n_samples:,} samples x {len(ds.features)} features from {len(ds.conditions)} conditions "
-              f"({ds.source}) in {wall:.1f} s")
+        print(f"{out}: {_count(ds.n_samples, 'sample')} x {_count(len(ds.features), 'feature')} from "
+              f"{_count(len(ds.conditions), 'condition')} ({ds.source}) in {wall:.1f} s")
         print(f"  class shares {shares}")
         print(f"  sha256 {summary['sha256']}")
         print(f"  summary: {summary_path}")
@@ -48,6 +56,14 @@ def cmd_dataset(a) -> int:
 
 
 # ---------------------------------------------------------------------------- train
+def _same_path(a, b) -> bool:
+    """The same file (one of them may not exist yet: then the same absolute path)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.abspath(a) == os.path.abspath(b)
+
+
 def _hidden_list(text: str) -> list:
     try:
         hs = [int(x) for x in comma_list(text)]
@@ -60,22 +76,41 @@ def _hidden_list(text: str) -> list:
     return hs
 
 
+# Which optimiser each optimiser-specific option belongs to (the others are common to all three).
+OPTION_OWNERS = (
+    ("sigma", "--sigma", ("scg",), "an SCG parameter"),
+    ("lambda_", "--lambda", ("scg",), "an SCG parameter"),
+    ("lr", "--lr", ("adam", "lbfgs"), "SCG has no learning rate"),
+    ("batch_size", "--batch-size", ("adam",), "scg and lbfgs are full batch"),
+    ("min_grad", "--min-grad", ("scg", "lbfgs"), "adam's gradient is a minibatch's, not a convergence test"),
+)
+
+
+def _check_optimizer_options(a) -> None:
+    """Refuse an option the chosen optimiser would silently ignore."""
+    for dest, flag, owners, why in OPTION_OWNERS:
+        if getattr(a, dest) is not None and a.optimizer not in owners:
+            raise UsageError(f"{flag} applies to --optimizer {'|'.join(owners)}, not {a.optimizer} ({why})")
+
+
 def cmd_train(a) -> int:
     from ..fileio import check_out_file, check_plot
     from ..learn.train import TrainConfig, grid_search
     from ..report.plots import plot_history
-    out = check_out_file(a.out, "--out", suffix=".json")
+    if a.dataset:
+        summary = Path(a.dataset).with_suffix(".json")      # where `annmpc dataset` writes its summary
+        if _same_path(a.out, summary):
+            raise UsageError(f"--out {a.out} is the summary of --dataset {a.dataset} (annmpc dataset writes it "
+                             "beside the .npz): writing the model there would destroy it; choose another name")
+    out = check_out_file(a.out, "--out", suffix=".json", inputs=[("--dataset", a.dataset)])
     plot = check_plot(a.plot) if a.plot else None
     hiddens = _hidden_list(a.hidden)
     if a.dataset and (a.only or a.delay_features):
         raise UsageError("--only and --delay-features apply to --paper-dataset; a --dataset file is used as it is")
-    if a.optimizer == "scg" and a.lr is not None:
-        raise UsageError("--lr applies to --optimizer adam|lbfgs (SCG has no learning rate)")
-    if a.optimizer != "adam" and a.batch_size is not None:
-        raise UsageError("--batch-size applies to --optimizer adam (scg and lbfgs are full batch)")
+    _check_optimizer_options(a)
+    given = {k: getattr(a, k) for k in ("sigma", "lambda_", "min_grad", "batch_size") if getattr(a, k) is not None}
     cfg = TrainConfig(hidden=hiddens[0], optimizer=a.optimizer, epochs=a.epochs, max_fail=a.max_fail,
-                      min_grad=a.min_grad, sigma=a.sigma, lambda_=a.lambda_, lr=a.lr, seed=a.seed,
-                      threads=a.threads, precondition=a.precondition, **({"batch_size": a.batch_size} if a.batch_size else {}))
+                      lr=a.lr, seed=a.seed, threads=a.threads, precondition=a.precondition, **given)
     if a.dataset:
         from ..learn.dataset import load_dataset
         ds = load_dataset(a.dataset)
@@ -129,7 +164,8 @@ def register(sub) -> None:
     d = sub.add_parser(
         "dataset", help="run the FS-MPC expert over the training conditions and store its decisions",
         description="Run the paper's FS-MPC expert in closed loop over the 70 training conditions T1..T70 "
-                    "(or --only 60, or a --conditions file) and write features (DESIGN.md order, measured io) "
+                    "(or --only 60, or a --conditions file) and write features (measured io; the input order "
+                    "if_alpha .. vref_beta of README.md, section Conventions) "
                     "and labels (vector index 0..6) to an .npz, with a JSON summary beside it. "
                     "--paper-dataset imports the published .mat files into the same format instead.")
     src = d.add_argument_group("source")
@@ -171,9 +207,10 @@ def register(sub) -> None:
                         "up to 20 iterations per epoch)")
     n.add_argument("--epochs", type=int_in(1, 1_000_000), default=1000, help="maximum epochs (default 1000)")
     n.add_argument("--max-fail", type=int_in(1, 1_000_000), default=6, help="stop after this many validation failures (default 6)")
-    n.add_argument("--min-grad", type=_nonneg_float, default=1e-6, help="stop below this gradient norm (default 1e-6)")
-    n.add_argument("--sigma", type=_pos_float, default=5e-5, help="SCG sigma (default 5e-5)")
-    n.add_argument("--lambda", dest="lambda_", type=_nonneg_float, default=5e-7, help="SCG lambda (default 5e-7)")
+    n.add_argument("--min-grad", type=_nonneg_float, help="scg and lbfgs: stop below this gradient norm "
+                                                          "(>= 0; default 1e-6)")
+    n.add_argument("--sigma", type=_pos_float, help="SCG sigma (> 0; default 5e-5)")
+    n.add_argument("--lambda", dest="lambda_", type=_pos_float, help="SCG lambda (> 0; default 5e-7)")
     n.add_argument("--lr", type=_pos_float, help="learning rate of adam (default 0.01) or lbfgs (default 1)")
     n.add_argument("--batch-size", type=int_in(1, 16384), help="adam's minibatch size (default 512; an epoch is one shuffled pass)")
     n.add_argument("--precondition", choices=("whiten", "none"), default="whiten",

@@ -226,8 +226,34 @@ class ANNModel:
         }
 
     def save(self, path) -> None:
+        """Write model.json; a NaN or an infinity anywhere (weights, scaling, metrics) is refused:
+        JSON has no such numbers, and no reader could load the file."""
         from ..fileio import write_json
-        write_json(path, self.to_json())
+        d = self.to_json()
+        bad = _non_finite_at(d)
+        if bad is not None:
+            raise ConfigError(f"{path}: not written: the model holds a non-finite number at {bad[0]} ({bad[1]}), "
+                              "which JSON cannot store")
+        write_json(path, d)
+
+
+def _non_finite_at(obj, where: str = ""):
+    """(dotted path, value) of the first NaN or infinity in nested dicts/lists/tuples of ``obj``, or None."""
+    if isinstance(obj, dict):
+        items = ((f"{where}.{k}" if where else str(k), v) for k, v in obj.items())
+    elif isinstance(obj, (list, tuple)):
+        items = ((f"{where}[{i}]", v) for i, v in enumerate(obj))
+    elif isinstance(obj, (float, np.floating)) and not math.isfinite(obj):
+        return where, float(obj)
+    elif isinstance(obj, np.ndarray) and obj.dtype.kind == "f" and not np.all(np.isfinite(obj)):
+        return where, float(obj[~np.isfinite(obj)][0])
+    else:
+        return None
+    for k, v in items:
+        bad = _non_finite_at(v, k)
+        if bad is not None:
+            return bad
+    return None
 
 
 def _array(d: dict, key: str, where: str, shape: tuple | None = None) -> np.ndarray:

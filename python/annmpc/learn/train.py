@@ -102,11 +102,11 @@ class TrainConfig:
             raise ConfigError(f"epochs must be 0..1000000, got {self.epochs!r}")
         if not (isinstance(self.max_fail, int) and self.max_fail >= 1):
             raise ConfigError(f"max-fail must be an integer >= 1, got {self.max_fail!r}")
-        for name, v in (("min-grad", self.min_grad), ("sigma", self.sigma), ("lambda", self.lambda_)):
-            if not (math.isfinite(v) and v >= 0):
-                raise ConfigError(f"{name} must be finite and >= 0, got {v!r}")
-        if self.sigma <= 0 or self.lambda_ <= 0:
-            raise ConfigError("SCG sigma and lambda must be > 0")
+        if not (math.isfinite(self.min_grad) and self.min_grad >= 0):
+            raise ConfigError(f"min-grad must be finite and >= 0, got {self.min_grad!r}")
+        for name, v in (("sigma", self.sigma), ("lambda", self.lambda_)):
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"SCG {name} must be finite and > 0, got {v!r}")
         if self.lr is not None and not (math.isfinite(self.lr) and self.lr > 0):
             raise ConfigError(f"learning rate must be > 0, got {self.lr!r}")
         if not (isinstance(self.seed, int) and 0 <= self.seed < 2 ** 63):
@@ -135,14 +135,31 @@ class TrainConfig:
                    if self.optimizer == "lbfgs" else {})}
 
 
-def split_indices(n: int, seed: int, fractions=SPLIT):
-    """dividerand: a random permutation cut into round(0.70 n), round(0.15 n) and the rest."""
-    if n < 3:
-        raise ConfigError(f"need at least 3 samples to split, got {n}")
-    perm = np.random.default_rng([seed, 0]).permutation(n)
+def _split_counts(n: int, fractions=SPLIT) -> tuple:
+    """(train, validation, test) sizes of :func:`split_indices` for ``n`` samples."""
     n_tr = max(1, int(round(fractions[0] * n)))
     n_va = max(1, int(round(fractions[1] * n)))
-    n_va = min(n_va, n - n_tr - 1)
+    n_va = max(0, min(n_va, n - n_tr - 1))
+    return n_tr, n_va, max(0, n - n_tr - n_va)
+
+
+def min_split_samples(fractions=SPLIT) -> int:
+    """The fewest samples whose split leaves no part empty (6 for 70/15/15)."""
+    return next(m for m in range(3, 1_000_000) if min(_split_counts(m, fractions)) > 0)
+
+
+def split_indices(n: int, seed: int, fractions=SPLIT):
+    """dividerand: a random permutation cut into round(0.70 n), round(0.15 n) and the rest.
+    A dataset too small for every part to get a sample is refused: an empty validation split
+    would stop nothing and an empty test split would score nothing (NaN metrics)."""
+    counts = _split_counts(n, fractions)
+    if min(counts) == 0:
+        need = min_split_samples(fractions)
+        shares = "/".join(f"{100 * f:g}" for f in fractions)
+        raise ConfigError(f"the dataset has {n} sample{'' if n == 1 else 's'}: too few for a {shares} "
+                          f"train/validation/test split with a sample in each part (need at least {need})")
+    n_tr, n_va, _ = counts
+    perm = np.random.default_rng([seed, 0]).permutation(n)
     return np.sort(perm[:n_tr]), np.sort(perm[n_tr:n_tr + n_va]), np.sort(perm[n_tr + n_va:])
 
 
@@ -257,6 +274,9 @@ def train(ds, cfg: TrainConfig = TrainConfig(), *, progress: bool = False, split
                 or np.abs(soft.sum(axis=1) - 1).max() > 1e-9:
             raise ConfigError(f"soft targets must be ({n}, {N_VECTORS}) probabilities")
     tr, va, te = split if split is not None else split_indices(n, cfg.seed)
+    if min(len(tr), len(va), len(te)) == 0:
+        raise ConfigError(f"the split leaves an empty part ({len(tr)} train / {len(va)} validation / {len(te)} test "
+                          "samples): every part needs at least one")
     x_min, x_max = X[tr].min(axis=0), X[tr].max(axis=0)
     gain, offset = minmax_gain_offset(x_min, x_max)
     Xs = X * gain + offset                  # the model's inputs (mapminmax)
