@@ -35,3 +35,23 @@ def one_line_error(p, *needles):
     for n in needles:
         assert n in lines[0], lines[0]
     return lines[0]
+
+
+def main_in_process(capsys, *args):
+    """The CLI called in this process, as a user calls it: (exit status, stderr)."""
+    from annmpc.cli import main
+    try:
+        rc = main([str(a) for a in args])
+    except SystemExit as e:
+        rc = e.code
+    return rc, capsys.readouterr().err
+
+
+def one_line_error_rc(rc, err, *needles):
+    """:func:`one_line_error` for an in-process call's (exit status, stderr)."""
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for n in needles:
+        assert n in lines[0], lines[0]
+    return lines[0]

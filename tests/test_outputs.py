@@ -13,25 +13,10 @@ import pytest
 from annmpc.cli import main
 from annmpc.errors import ConfigError
 from annmpc.fileio import MANIFEST_SCHEMA
-from conftest import ROOT
+from conftest import ROOT, main_in_process, one_line_error_rc
 from gen_probe import random_model
 
 
-def _main(capsys, *args):
-    """In-process CLI call: (exit status, stderr). Anything but a ConfigError propagates."""
-    try:
-        rc = main([str(a) for a in args])
-    except SystemExit as e:
-        rc = e.code
-    return rc, capsys.readouterr().err
-
-
-def _one_line_error(rc, err, *needles):
-    assert rc == 2, err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in err, err
-    for n in needles:
-        assert n in lines[0], lines[0]
 
 
 def _tree(root: Path) -> dict:
@@ -94,8 +79,8 @@ def _generated_with_an_edit(tmp_path, model_file):
 def test_firmware_never_replaces_what_annmpc_did_not_write(tmp_path, capsys, model_file, setup):
     target, needle = setup(tmp_path, model_file)
     before = _tree(tmp_path)
-    rc, err = _main(capsys, "firmware", "--model", model_file, "--out", target, "--golden-steps", "10")
-    _one_line_error(rc, err, f"--out {target}", needle)
+    rc, err = main_in_process(capsys, "firmware", "--model", model_file, "--out", target, "--golden-steps", "10")
+    one_line_error_rc(rc, err, f"--out {target}", needle)
     assert _tree(tmp_path) == before                       # nothing touched, no temporary folder left
 
 
@@ -103,7 +88,7 @@ def test_firmware_replaces_a_folder_it_generated_and_fills_an_empty_one(tmp_path
     gen, empty = _generate(tmp_path / "gen"), tmp_path / "empty"
     empty.mkdir()
     for d in (gen, empty):
-        rc, err = _main(capsys, "firmware", "--model", model_file, "--out", d, "--golden-steps", "10")
+        rc, err = main_in_process(capsys, "firmware", "--model", model_file, "--out", d, "--golden-steps", "10")
         assert rc == 0, err
         m = json.loads((d / "manifest.json").read_text())
         assert "porting_kit" in m and set(m["files"]) == {p.name for p in d.iterdir()} - {"manifest.json"}
@@ -119,8 +104,8 @@ def test_no_output_inside_a_generated_folder(tmp_path, capsys, model_file, args)
     (or delete the output): refused before the work, nothing written."""
     gen = _generate(tmp_path / "gen")
     before = _tree(tmp_path)
-    rc, err = _main(capsys, *(a.format(model=model_file, gen=gen) for a in args))
-    _one_line_error(rc, err, f"is inside the generated folder {gen}")
+    rc, err = main_in_process(capsys, *(a.format(model=model_file, gen=gen) for a in args))
+    one_line_error_rc(rc, err, f"is inside the generated folder {gen}")
     assert _tree(tmp_path) == before
 
 
@@ -157,9 +142,9 @@ def test_reproduce_checks_the_c_folders_it_replaces_before_training(tmp_path, ca
     out, cache = tmp_path / "out", tmp_path / "cache"
     (out / "firmware" / "ann").mkdir(parents=True)
     (out / "firmware" / "ann" / "keep.txt").write_text("mine\n")
-    rc, err = _main(capsys, "reproduce", "--cases", "S1", "--controllers", "c_ann_q16", "--workers", "1",
+    rc, err = main_in_process(capsys, "reproduce", "--cases", "S1", "--controllers", "c_ann_q16", "--workers", "1",
                     "--cache", cache, "--out", out)
-    _one_line_error(rc, err, "firmware/ann", "not a folder annmpc generated")
+    one_line_error_rc(rc, err, "firmware/ann", "not a folder annmpc generated")
     assert not cache.exists() and (out / "firmware" / "ann" / "keep.txt").read_text() == "mine\n"
 
 
@@ -206,8 +191,8 @@ def test_outputs_are_checked_before_the_work(tmp_path, capsys, model_file, args,
     where = {"dir": d, "file": f, "conds": conds, "model": model_file, "net": tmp_path / "net.m",
              "nowhere": tmp_path / "nowhere", "tmp": tmp_path}
     before = _tree(tmp_path)
-    rc, err = _main(capsys, *(a.format(**where) for a in args))
-    _one_line_error(rc, err, needle.format(**where))
+    rc, err = main_in_process(capsys, *(a.format(**where) for a in args))
+    one_line_error_rc(rc, err, needle.format(**where))
     assert _tree(tmp_path) == before                       # nothing written, no cache, no temporary file
 
 
@@ -252,8 +237,8 @@ def test_an_output_folder_that_cannot_be_written_is_refused_before_the_work(tmp_
     conds.write_text(CONDS)
     where = {"ro": unwritable, "conds": conds, "model": model_file, "nowhere": tmp_path / "nowhere", "tmp": tmp_path}
     before = _tree(tmp_path)
-    rc, err = _main(capsys, *(a.format(**where) for a in args))
-    _one_line_error(rc, err, f"cannot write in {unwritable}")
+    rc, err = main_in_process(capsys, *(a.format(**where) for a in args))
+    one_line_error_rc(rc, err, f"cannot write in {unwritable}")
     assert _tree(tmp_path) == before                       # in particular no m.json beside a failed plot
 
 
@@ -410,8 +395,8 @@ def test_a_nonsense_cost_model_is_refused_naming_the_file_and_field(tmp_path, ca
         load_target(str(bad))
     assert str(bad) in str(e.value) and field in str(e.value), e.value
     out = tmp_path / "budget"
-    rc, err = _main(capsys, "budget", "--target", bad, "--firmware", tmp_path / "nowhere", "--out", out)
-    _one_line_error(rc, err, str(bad), field)
+    rc, err = main_in_process(capsys, "budget", "--target", bad, "--firmware", tmp_path / "nowhere", "--out", out)
+    one_line_error_rc(rc, err, str(bad), field)
     assert not out.exists()
 
 

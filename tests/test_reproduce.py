@@ -72,3 +72,81 @@ def test_sweep_monte_carlo(tmp_path):
     assert all(r["thd_percent"] > 0 for r in rows)
     p = run_cli("sweep", "--conditions", tmp_path / "nope.toml", check=False)
     assert p.returncode == 2 and "cannot read" in p.stderr
+
+
+# ------------------------------------------------------------------ the tables and the summary, on made-up rows
+def _rows(cases, thd: dict) -> list:
+    """Made-up runs: ``thd[controller]`` the THD of every case."""
+    return [{"case": c, "controller": k, "thd_percent": v, "v1_peak_V": 200.0, "settling_time_s": 5e-3}
+            for c in cases for k, v in thd.items()]
+
+
+def _write(tmp_path, cases, thd: dict):
+    from annmpc.report.reproduce import write_outputs
+    controllers = tuple(thd)
+    res = write_outputs(tmp_path, _rows(cases, thd), controllers, {"annmpc_version": "x", "rotation": "paper"})
+    return res, (tmp_path / "table3.md").read_text()
+
+
+def test_the_tables_give_the_loads_values(tmp_path):
+    import csv
+    res, md = _write(tmp_path, ["S1", "S30", "S31"], {"mpc": 2.0})
+    rows = {r["case"]: r for r in res["rows"]}
+    assert rows["S1"]["R_ohm"] == 10.0 and rows["S1"]["R_nl_ohm"] is None
+    assert rows["S30"]["load"] == "open" and rows["S30"]["R_ohm"] is None
+    assert rows["S31"]["R_nl_ohm"] == 10.0 and rows["S31"]["C_nl_uF"] == 3000.0 and rows["S31"]["R_ohm"] is None
+    assert "| S1 | R 10 ohm |" in md and "| S30 | open circuit |" in md
+    assert "| S31 | rectifier, R_nl 10 ohm, C_nl 3 mF |" in md
+    with open(tmp_path / "table3.csv", newline="") as f:
+        got = {r["case"]: r for r in csv.DictReader(f)}
+    assert got["S31"]["R_nl_ohm"] == "10.0" and got["S31"]["C_nl_uF"] == "3000.0" and got["S1"]["R_ohm"] == "10.0"
+    assert json.loads((tmp_path / "table3.json").read_text())["rows"][2]["C_nl_uF"] == 3000.0
+
+
+def test_each_network_is_compared_with_the_papers_same_network(tmp_path):
+    # S39: the paper's ANN-60 loses to its MPC, its ANN-70 wins; S31: both win
+    res, md = _write(tmp_path, ["S31", "S39"], {"mpc": 2.0, "ann60": 1.0})
+    line = next(x for x in res["summary"] if x.startswith("- ann60"))
+    assert "**2 of 2**" in line and "the paper: ANN-60 beats MPC in 1 of 2" in line, line
+    assert "ANN-70" not in line
+    res, md = _write(tmp_path, ["S31", "S39"], {"mpc": 2.0, "ann70": 3.0, "c_ann_q16": 1.0})
+    ann70, q16 = (next(x for x in res["summary"] if x.startswith(f"- {k}")) for k in ("ann70", "c_ann_q16"))
+    assert "**0 of 2**" in ann70 and "ANN-70 beats MPC in 2 of 2" in ann70, ann70
+    assert q16.startswith("- c_ann_q16 (ann70) ") and "**2 of 2**" in q16 and "ANN-70 beats MPC in 2 of 2" in q16
+    assert "| mpc | ann70 | c_ann_q16 (ann70) |" in md and "running ann70's network" in md
+    assert res["meta"]["networks"] == {"ann70": "ann70", "c_ann_q16": "ann70"}
+
+
+@pytest.mark.parametrize("controllers, paper", [
+    (("mpc", "ann60"), ["paper MPC", "paper ANN60"]),
+    (("mpc", "ann70"), ["paper MPC", "paper ANN70"]),
+    (("c_ann_q16",), ["paper MPC", "paper ANN70"]),
+    (("mpc", "ann60", "ann70", "c_ann_q16", "c_mpc_q32"), ["paper MPC", "paper ANN60", "paper ANN70"]),
+    (("mpc", "c_mpc_q32"), ["paper MPC"]),
+])
+def test_fig15_draws_the_papers_bars_of_the_networks_run(tmp_path, monkeypatch, controllers, paper):
+    import matplotlib.axes
+    drawn, bar = [], matplotlib.axes.Axes.bar
+
+    def record(self, *a, **k):
+        drawn.append(k.get("label"))
+        return bar(self, *a, **k)
+    monkeypatch.setattr(matplotlib.axes.Axes, "bar", record)
+    _write(tmp_path, ["S1"], dict.fromkeys(controllers, 1.0))
+    assert [d for d in drawn if d.startswith("paper")] == paper
+    assert ("c_ann_q16 (ann70)" in drawn) == ("c_ann_q16" in controllers)
+
+
+def test_the_summary_points_to_the_plant_model_in_the_readme(tmp_path):
+    from conftest import ROOT
+    res, md = _write(tmp_path, ["S1"], {"mpc": 2.0})
+    assert "DESIGN.md" not in md and "DESIGN.md" not in " ".join(res["summary"])
+    assert "README.md (section Conventions, Plant model)" in md
+    readme = (ROOT / "README.md").read_text().splitlines()
+    assert "### Plant model" in readme[readme.index("## Conventions"):][:20]
+
+
+def test_reproduce_cli_refuses_repeated_names():
+    for args in (["--cases", "S1,S1"], ["--controllers", "mpc,mpc"]):
+        p = run_cli("reproduce", *args, check=False)
+        assert p.returncode == 2 and "given more than once" in p.stderr and len(p.stderr.strip().splitlines()) == 1

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from .. import __version__
+from ..errors import ConfigError
 from .common import DEFAULT_CACHE, UsageError, comma_list, int_in, print_json, si_value
 
 DEFAULT_OUT = Path("build") / "reproduce"
@@ -17,7 +18,8 @@ DEFAULT_FIGURES = "S1,S20,S33,S49"          # drawn for those of them that are r
 
 def _add_engine_args(p) -> None:
     g = p.add_argument_group("sweep engine")
-    g.add_argument("--workers", type=int_in(1, 64), default=2, help="worker processes (default 2; 1 = in-process)")
+    g.add_argument("--workers", type=int_in(1, 64), default=2,
+                   help="worker processes, 1..64 (default 2; 1 = in-process)")
     g.add_argument("--dask-scheduler", metavar="ADDRESS",
                    help="run the tasks on a Dask distributed cluster (tcp://host:8786) instead")
 
@@ -29,20 +31,63 @@ def _check_scheduler(a) -> None:
         check_scheduler(a.dask_scheduler)
 
 
+REPRODUCE_CASES = "reproduce takes S1..S50: e.g. S1,S20, S1-S10 or all"
+
+
+def _repeated(items) -> list:
+    """The items that occur more than once, in order of their first repetition."""
+    seen, out = set(), []
+    for x in items:
+        if x in seen and x not in out:
+            out.append(x)
+        seen.add(x)
+    return out
+
+
+def parse_cases(text: str, flag: str = "--cases") -> list:
+    """--cases (--figures): Table III case names, each once (a one-line UsageError saying what is
+    taken: the training conditions T1..T70 that other commands take are not Table III cases)."""
+    from ..physics.conditions import TEST_CASES, parse_case_list
+    if str(text).strip().lower() == "all":
+        return list(TEST_CASES)
+    parts = comma_list(text)
+    if not parts:
+        raise UsageError(f"{flag} is empty ({REPRODUCE_CASES})")
+    cases = []
+    for part in parts:
+        try:
+            got = parse_case_list(part)
+        except ConfigError:
+            got = []
+        if not got or any(c not in TEST_CASES for c in got):
+            raise UsageError(f"{flag}: {part} is not a Table III case{' range' if '-' in part else ''} "
+                             f"({REPRODUCE_CASES})")
+        cases += got
+    twice = _repeated(cases)
+    if twice:
+        raise UsageError(f"{flag} {text}: {', '.join(twice)} given more than once")
+    return cases
+
+
 def cmd_reproduce(a) -> int:
     from ..learn.pipeline import ensure_model
-    from ..physics.conditions import parse_case_list
-    from ..report.reproduce import ALL_CONTROLLERS, check_outputs, run_reproduce
-    cases = parse_case_list(a.cases)
-    if any(not c.startswith("S") for c in cases):
-        raise UsageError("--cases takes Table III cases S1..S50")
+    from ..report.reproduce import ALL_CONTROLLERS, check_outputs, networks_needed, run_reproduce
+    cases = parse_cases(a.cases)
     controllers = tuple(comma_list(a.controllers))
+    if not controllers:
+        raise UsageError(f"--controllers is empty (choose from {', '.join(ALL_CONTROLLERS)})")
     bad = [c for c in controllers if c not in ALL_CONTROLLERS]
     if bad:
         raise UsageError(f"unknown controller(s) {', '.join(bad)} (choose from {', '.join(ALL_CONTROLLERS)})")
+    twice = _repeated(controllers)
+    if twice:
+        raise UsageError(f"--controllers {a.controllers}: {', '.join(twice)} given more than once")
     if "ann_paper" in controllers and not a.paper_dataset:
         raise UsageError("controller ann_paper needs --paper-dataset DIR")
-    asked = parse_case_list(a.figures) if a.figures else []
+    if a.paper_dataset and "ann_paper" not in controllers:
+        raise UsageError("--paper-dataset trains the network of controller ann_paper: add ann_paper to "
+                         "--controllers (without it the dataset would not be read)")
+    asked = parse_cases(a.figures, "--figures") if a.figures else []
     if a.figures != DEFAULT_FIGURES and any(c not in cases for c in asked):     # the default: those run of it
         raise UsageError(f"--figures {', '.join(c for c in asked if c not in cases)}: not among the cases run "
                          "(add them to --cases)")
@@ -54,11 +99,12 @@ def cmd_reproduce(a) -> int:
     quiet = a.json
     models = {}
     cache = Path(a.cache)
-    if any(c in controllers for c in ("ann60",)):
+    need = networks_needed(controllers)          # FS-MPC, in Python or in C, runs no network
+    if "ann60" in need:
         models["ann60"], _ = ensure_model(cache, 60, quiet=quiet, workers=a.workers)
-    if any(c in controllers for c in ("ann70", "c_ann_q16", "c_mpc_q32")):
+    if "ann70" in need:
         models["ann70"], _ = ensure_model(cache, 70, quiet=quiet, workers=a.workers)
-    if "ann_paper" in controllers:
+    if "ann_paper" in need:
         models["ann_paper"] = _paper_model(cache, a.paper_dataset, quiet)
     out = Path(a.out)
     result = run_reproduce(cases, controllers, models, out, workers=a.workers, scheduler=a.dask_scheduler,
@@ -94,10 +140,15 @@ def cmd_sweep(a) -> int:
     from ..fileio import check_out_file, write_json
     from ..physics.conditions import load_conditions_file
     from ..report.sweep import run_tasks
-    if a.out:
-        check_out_file(a.out, "--out", suffix=".json")
     if a.controller == "ann" and not a.model:
         raise UsageError("--controller ann needs --model model.json")
+    if a.model and a.controller != "ann":
+        raise UsageError(f"--model applies to --controller ann (this sweep runs --controller {a.controller}, "
+                         "which has no network)")
+    if a.seed is not None and not a.monte_carlo:
+        raise UsageError("--seed seeds the Monte-Carlo draws: it needs --monte-carlo N (without it nothing is drawn)")
+    if a.out:
+        check_out_file(a.out, "--out", suffix=".json", inputs=[("--conditions", a.conditions), ("--model", a.model)])
     if (a.mismatch_L or a.mismatch_C) and a.controller != "mpc":
         raise UsageError("model mismatch applies to --controller mpc (the ANN has no model)")
     if (a.mismatch_L or a.mismatch_C) and not a.monte_carlo:
@@ -128,7 +179,8 @@ def cmd_sweep(a) -> int:
                 print(f"warning: condition {c.name}: rotation {c.params.rotation} is not the one the network was "
                       f"trained on ({model.rotation})", file=sys.stderr)
     _check_scheduler(a)
-    rng = np.random.default_rng(a.seed)
+    seed = (0 if a.seed is None else a.seed) if a.monte_carlo else None
+    rng = np.random.default_rng(seed)
     tasks = []
     for c in conds:
         n = max(1, a.monte_carlo)
@@ -142,7 +194,7 @@ def cmd_sweep(a) -> int:
     rows = run_tasks(sweep_task, tasks, workers=a.workers, scheduler=a.dask_scheduler, progress=not a.json,
                      desc="sweep")
     out = {"annmpc_version": __version__, "conditions_file": str(a.conditions), "controller": a.controller,
-           "monte_carlo": a.monte_carlo, "mismatch_sigma": {"L": a.mismatch_L, "C": a.mismatch_C}, "seed": a.seed,
+           "monte_carlo": a.monte_carlo, "mismatch_sigma": {"L": a.mismatch_L, "C": a.mismatch_C}, "seed": seed,
            "wall_s": time.perf_counter() - t0, "rows": rows}
     if a.out:
         write_json(a.out, out)
@@ -164,10 +216,13 @@ def register(sub) -> None:
                        description="Simulate the 50 unseen test cases of Table III with FS-MPC, the ANN trained "
                                    "on 60 and 70 conditions, and the generated fixed-point C in the loop; "
                                    "write Markdown, CSV, JSON and figures side by side with the paper's numbers.")
-    p.add_argument("--cases", default="all", help="e.g. S1,S20 or S1-S10 (default all 50)")
+    p.add_argument("--cases", default="all", help="Table III cases, each once: e.g. S1,S20 or S1-S10 (default all 50)")
     p.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS),
-                   help=f"comma list from {', '.join(ALL_CONTROLLERS)} (default {','.join(DEFAULT_CONTROLLERS)})")
-    p.add_argument("--paper-dataset", metavar="DIR", help="also train on the published data (controller ann_paper)")
+                   help=f"comma list from {', '.join(ALL_CONTROLLERS)}, each once (default "
+                        f"{','.join(DEFAULT_CONTROLLERS)}); c_ann_q16 runs ann70's network, the FS-MPCs none")
+    p.add_argument("--paper-dataset", metavar="DIR",
+                   help="the published dataset, to train the network of controller ann_paper (with ann_paper "
+                        "among --controllers)")
     p.add_argument("--figures", default=DEFAULT_FIGURES, help="cases to draw waveforms of, among those run (default S1,S20,S33,S49)")
     p.add_argument("--t-end", type=si_value("s", 0.11, 10.0, lo_open=False), default=0.14,
                    help="simulated time per case [s], in [0.11, 10] (the THD window ends at 0.11 s; default 0.14)")
@@ -183,15 +238,19 @@ def register(sub) -> None:
                                    "log-normally around the plant's (controller-model mismatch). Each run lasts at least "
                                    "0.11 s, so that the 2-cycle THD window from 0.07 s fits.")
     s.add_argument("--conditions", required=True, type=Path, help="condition file (.toml or .json)")
-    s.add_argument("--controller", choices=("mpc", "ann"), default="mpc")
-    s.add_argument("--model", help="model.json for --controller ann")
+    s.add_argument("--controller", choices=("mpc", "ann"), default="mpc",
+                   help="mpc: the paper's FS-MPC (default; the Monte-Carlo mismatch applies to it); "
+                        "ann: the network of --model")
+    s.add_argument("--model", help="model.json for --controller ann (only with it)")
     s.add_argument("--monte-carlo", type=int_in(0, 100_000), default=0, metavar="N", help="N mismatch samples per condition")
     s.add_argument("--mismatch-L", type=si_value(lo=0.0, hi=2.0, lo_open=False), default=0.0,
                    help="with --monte-carlo: log-normal sigma of the model's L / plant L")
     s.add_argument("--mismatch-C", type=si_value(lo=0.0, hi=2.0, lo_open=False), default=0.0,
                    help="with --monte-carlo: log-normal sigma of the model's C / plant C")
-    s.add_argument("--seed", type=int_in(0, 2**63 - 1), default=0, help="seed of the Monte-Carlo draws (default 0)")
-    s.add_argument("--out", type=Path, help="write the rows as JSON")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--seed", type=int_in(0, 2**63 - 1),
+                   help="with --monte-carlo: seed of the draws (default 0)")
+    s.add_argument("--out", type=Path, help="write the rows as JSON (not over an input file)")
+    s.add_argument("--json", action="store_true",
+                   help="print the result (settings and every run's row) as JSON instead of the per-condition summary")
     _add_engine_args(s)
     s.set_defaults(func=cmd_sweep)

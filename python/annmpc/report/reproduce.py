@@ -6,8 +6,9 @@ Controllers (labels):
   ann60      the MLP trained on annmpc's own dataset of the 60 resistive training conditions
   ann70      ... of all 70 training conditions
   ann_paper  (with --paper-dataset) the MLP trained on the published dataset
-  c_ann_q16  the generated fixed-point ANN (ann70, 16-bit) in the loop, through cffi
-  c_mpc_q32  the generated fixed-point FS-MPC, regenerated for each case's Ts, L, C, Vdc
+  c_ann_q16  the generated fixed-point ANN (ann70's network, 16-bit) in the loop, through cffi
+  c_mpc_q32  the generated fixed-point FS-MPC, regenerated for each case's Ts, L, C, Vdc (no
+             network: the generator's ANN slots get a stand-in, which this controller never runs)
 All run with the reference rotation of the training data (the paper's), so the ANN sees what it
 learned and every controller faces the same reference.
 """
@@ -20,6 +21,35 @@ from pathlib import Path
 THD_LIMIT = 8.0          # IEC 62040-3 limit for the output voltage of a UPS
 ALL_CONTROLLERS = ("mpc", "ann60", "ann70", "ann_paper", "c_ann_q16", "c_mpc_q32")
 DEFAULT_CONTROLLERS = ("mpc", "ann60", "ann70", "c_ann_q16", "c_mpc_q32")
+# The network each controller runs (a key of the ``models`` dict), for those that run one: the
+# generated ANN is ann70's.
+NETWORK = {"ann60": "ann60", "ann70": "ann70", "ann_paper": "ann_paper", "c_ann_q16": "ann70"}
+# The paper's figure each network is compared with: its ANN-60 and ANN-70 (the published dataset
+# holds the 70 training conditions, so a network trained on it is compared with ANN-70).
+PAPER_COLUMN = {"ann60": ("paper_ann60", "ANN-60"), "ann70": ("paper_ann70", "ANN-70"),
+                "ann_paper": ("paper_ann70", "ANN-70")}
+
+
+def networks_needed(controllers) -> list:
+    """The networks (keys of ``models``) the ``controllers`` run, in a fixed order; FS-MPC, in
+    Python or in C, needs none."""
+    need = {NETWORK[c] for c in controllers if c in NETWORK}
+    return [n for n in ("ann60", "ann70", "ann_paper") if n in need]
+
+
+def heading(controller: str) -> str:
+    """A controller's column heading: a generated ANN says whose network it runs."""
+    if controller in NETWORK and NETWORK[controller] != controller:
+        return f"{controller} ({NETWORK[controller]})"
+    return controller
+
+
+def mpc_standin():
+    """The network handed to the generator for an FS-MPC-only folder (generate() renders the ANN
+    controllers too; only annmpc_mpc_q32 is built and run, so the weights do not matter)."""
+    from ..control.features import PAPER_8
+    from .budget import synthetic_model
+    return synthetic_model(PAPER_8, 5)
 
 
 def case_task(spec: dict) -> dict:
@@ -41,9 +71,8 @@ def case_task(spec: dict) -> dict:
         fw = Path(spec["firmware"])
         if spec.get("per_case"):
             from ..codegen.firmware import FirmwareOptions, generate
-            from ..control.ann import load_model
             fw = fw / spec["case"]
-            generate(load_model(spec["model"]), params, fw, FirmwareOptions(controllers=(spec["c_name"],)))
+            generate(mpc_standin(), params, fw, FirmwareOptions(controllers=(spec["c_name"],)))
         ctl = CController(build(fw), spec["c_name"])
     else:
         raise ValueError(f"unknown controller kind {kind!r}")
@@ -72,8 +101,7 @@ def specs(cases, controllers, models: dict, fw_root: Path, *, rotation="paper", 
             elif label == "c_ann_q16":
                 s.update(kind="c", firmware=str(fw_root / "ann"), c_name="annmpc_ann_q16")
             elif label == "c_mpc_q32":
-                s.update(kind="c", firmware=str(fw_root / "mpc"), c_name="annmpc_mpc_q32", per_case=True,
-                         model=str(models["ann70"]))
+                s.update(kind="c", firmware=str(fw_root / "mpc"), c_name="annmpc_mpc_q32", per_case=True)
             out.append(s)
     return out
 
@@ -104,12 +132,37 @@ def prepare_firmware(models: dict, fw_root: Path, controllers) -> None:
         from ..control.ann import load_model
         from ..physics.params import SystemParams
         from ..verify.cbuild import build
-        generate(load_model(models["ann70"]), SystemParams(), fw_root / "ann",
+        generate(load_model(models[NETWORK["c_ann_q16"]]), SystemParams(), fw_root / "ann",
                  FirmwareOptions(controllers=("annmpc_ann_q16",)))
         build(fw_root / "ann")
 
 
 # ------------------------------------------------------------------ tables and report
+LOAD_COLUMNS = ("R_ohm", "R_nl_ohm", "C_nl_uF", "R_s_ohm", "L_s_uH")
+
+
+def load_values(load) -> dict:
+    """The load's values as Table III gives them (R; R_NL, C_NL of the diode bridge), and the
+    bridge's source impedance (ours: the paper's had none); None where they do not apply."""
+    d = dict.fromkeys(LOAD_COLUMNS)
+    if hasattr(load, "R_nl"):
+        d.update(R_nl_ohm=load.R_nl, C_nl_uF=round(load.C_nl * 1e6, 6), R_s_ohm=load.R_s,
+                 L_s_uH=round(load.L_s * 1e6, 6))
+    elif hasattr(load, "R"):
+        d["R_ohm"] = load.R
+    return d
+
+
+def load_cell(r: dict) -> str:
+    """The load of a table row, as the paper's Table III gives it."""
+    from ..physics.units import fmt_si
+    if r["R_nl_ohm"] is not None:
+        return f"rectifier, R_nl {fmt_si(r['R_nl_ohm'], 'ohm')}, C_nl {fmt_si(r['C_nl_uF'] * 1e-6, 'F')}"
+    if r["R_ohm"] is not None:
+        return f"R {fmt_si(r['R_ohm'], 'ohm')}"
+    return "open circuit" if r["load"] == "open" else r["load"]
+
+
 def table(rows: list, controllers) -> list:
     from ..physics.conditions import TEST_CASES
     by = {}
@@ -118,7 +171,8 @@ def table(rows: list, controllers) -> list:
     out = []
     for case, d in by.items():
         c = TEST_CASES[case]
-        row = {"case": case, "load": c.load.kind, "Ts_us": round(c.params.Ts * 1e6, 3), "L_mH": c.params.L * 1e3,
+        row = {"case": case, "load": c.load.kind, **load_values(c.load),
+               "Ts_us": round(c.params.Ts * 1e6, 3), "L_mH": c.params.L * 1e3,
                "C_uF": round(c.params.C * 1e6, 3), "Vdc": c.params.Vdc, "Vref": c.params.Vref,
                "paper_ann60": c.paper_thd_ann60, "paper_ann70": c.paper_thd_ann70, "paper_mpc": c.paper_thd_mpc,
                "paper_mpc_tss_ms": None if c.paper_tss_mpc is None else c.paper_tss_mpc * 1e3}
@@ -135,12 +189,14 @@ def table(rows: list, controllers) -> list:
 def honest_summary(tab: list, controllers) -> list:
     import numpy as np
     lines = []
-    ann = "ann70" if "ann70" in controllers else next((k for k in controllers if k.startswith("ann")), None)
-    if ann and "mpc" in controllers:
-        wins = [r["case"] for r in tab if r.get(f"thd_{ann}") is not None and r[f"thd_{ann}"] < r["thd_mpc"]]
-        paper_wins = sum(1 for r in tab if r["paper_ann70"] < r["paper_mpc"])
-        lines.append(f"- {ann} has a lower THD than FS-MPC in **{len(wins)} of {len(tab)}** cases "
-                     f"(the paper: ANN-70 beats MPC in {paper_wins} of {len(tab)}).")
+    if "mpc" in controllers:        # each network against our FS-MPC, beside the paper's same network
+        for ann in (k for k in controllers if k in NETWORK):
+            col, name = PAPER_COLUMN[NETWORK[ann]]
+            wins = [r["case"] for r in tab if r.get(f"thd_{ann}") is not None and r.get("thd_mpc") is not None
+                    and r[f"thd_{ann}"] < r["thd_mpc"]]
+            paper_wins = sum(1 for r in tab if r[col] < r["paper_mpc"])
+            lines.append(f"- {heading(ann)} has a lower THD than FS-MPC in **{len(wins)} of {len(tab)}** cases "
+                         f"(the paper: {name} beats MPC in {paper_wins} of {len(tab)}).")
     for k in controllers:
         over = [f"{r['case']} ({r[f'thd_{k}']:.2f} %)" for r in tab if r.get(f"thd_{k}") is not None
                 and r[f"thd_{k}"] > THD_LIMIT]
@@ -153,8 +209,9 @@ def honest_summary(tab: list, controllers) -> list:
     lines += [
         "- Why our figures differ from the paper's: their plant was a Simulink model (the published data's "
         "one-step transitions deviate from an ideal ZOH by ~0.4 V median, so it was not an ideal switched LC); "
-        "ours is the ideal model of DESIGN.md, integrated exactly. Their diode bridge had no line impedance; "
-        "ours has R_s + L_s (0.1 ohm, 100 uH by default). Our ANN is trained on our expert's data, not theirs. "
+        "ours is the ideal model of README.md (section Conventions, Plant model), integrated exactly. Their "
+        "diode bridge had no line impedance; ours has R_s + L_s (0.1 ohm, 100 uH by default). Our ANN is trained "
+        "on our expert's data, not theirs. "
         "And FS-MPC is chaotic: the THD of a 2-cycle window moves by several percent under any perturbation. "
         "We do not tune the plant to their numbers.",
     ]
@@ -168,6 +225,7 @@ def write_outputs(out: Path, rows: list, controllers, meta: dict) -> dict:
     from ..fileio import jsonable, write_json, write_text
     tab = table(rows, controllers)
     summary = honest_summary(tab, controllers)
+    meta = {**meta, "networks": {k: NETWORK[k] for k in controllers if k in NETWORK}}   # whose network each runs
     # CSV
     buf = io.StringIO()
     cols = list(tab[0].keys()) if tab else []
@@ -184,12 +242,12 @@ def write_outputs(out: Path, rows: list, controllers, meta: dict) -> dict:
     md = ["# Table III reproduction", "", f"annmpc {meta.get('annmpc_version')}, {len(tab)} cases, "
           f"controllers: {', '.join(controllers)}. Reference rotation: {meta.get('rotation')}.", "",
           "## Summary", ""] + summary + ["", "## THD [%] (ours vs the paper)", ""]
-    hdr = ["case", "load", "Ts us", "L mH", "C uF", "Vdc", "Vref"] + [f"{k}" for k in controllers] + \
+    hdr = ["case", "load", "Ts us", "L mH", "C uF", "Vdc", "Vref"] + [heading(k) for k in controllers] + \
           ["paper ANN60", "paper ANN70", "paper MPC"]
     md.append("| " + " | ".join(hdr) + " |")
     md.append("|" + "---|" * len(hdr))
     for r in tab:
-        cells = [r["case"], r["load"], f"{r['Ts_us']:g}", f"{r['L_mH']:g}", f"{r['C_uF']:g}", f"{r['Vdc']:g}",
+        cells = [r["case"], load_cell(r), f"{r['Ts_us']:g}", f"{r['L_mH']:g}", f"{r['C_uF']:g}", f"{r['Vdc']:g}",
                  f"{r['Vref']:g}"]
         cells += [_fmt(r.get(f"thd_{k}")) for k in controllers]
         cells += [_fmt(r["paper_ann60"]), _fmt(r["paper_ann70"]), _fmt(r["paper_mpc"])]
@@ -197,11 +255,15 @@ def write_outputs(out: Path, rows: list, controllers, meta: dict) -> dict:
     tss = [r for r in tab if r["paper_mpc_tss_ms"] is not None]
     if tss:
         md += ["", "## Settling time t_ss [ms] (S1-S10)", "",
-               "| case | " + " | ".join(controllers) + " | paper MPC |", "|" + "---|" * (len(controllers) + 2)]
+               "| case | " + " | ".join(heading(k) for k in controllers) + " | paper MPC |",
+               "|" + "---|" * (len(controllers) + 2)]
         for r in tss:
             md.append(f"| {r['case']} | " + " | ".join(_fmt(r.get(f'tss_ms_{k}'), 1) for k in controllers) +
                       f" | {r['paper_mpc_tss_ms']:g} |")
-    md += ["", "Figures: `fig15_thd.png` (THD per case, like the paper's Fig. 15), `waveforms_<case>.png`.", ""]
+    notes = [f"- {heading(k)}: the generated fixed-point ANN (16-bit) running {NETWORK[k]}'s network."
+             for k in controllers if k in NETWORK and NETWORK[k] != k]
+    md += [""] + notes + ([""] if notes else [])
+    md += ["Figures: `fig15_thd.png` (THD per case, like the paper's Fig. 15), `waveforms_<case>.png`.", ""]
     write_text(out / "table3.md", "\n".join(md))
     _plots(out, tab, rows, controllers)
     return result
@@ -211,12 +273,20 @@ def _fmt(v, nd=2):
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{nd}f}"
 
 
+def paper_series(controllers) -> list:
+    """The paper's bars of Fig. 15 to draw beside ours: its MPC, and its figure for each network
+    that was run (ANN-60 for ann60; ANN-70 for ann70, c_ann_q16, ann_paper)."""
+    cols = {PAPER_COLUMN[NETWORK[k]][0] for k in controllers if k in NETWORK}
+    return [("paper MPC", "paper_mpc")] + [(f"paper {name.replace('-', '')}", col) for col, name in
+                                           (("paper_ann60", "ANN-60"), ("paper_ann70", "ANN-70")) if col in cols]
+
+
 def _plots(out: Path, tab: list, rows: list, controllers) -> None:
     import numpy as np
     from ..fileio import atomic_path
     from .plots import _plt
     plt = _plt()
-    series = [(k, f"thd_{k}") for k in controllers] + [("paper MPC", "paper_mpc"), ("paper ANN70", "paper_ann70")]
+    series = [(heading(k), f"thd_{k}") for k in controllers] + paper_series(controllers)
     per_row = 25
     n_rows = max(1, -(-len(tab) // per_row))
     fig, axes = plt.subplots(n_rows, 1, figsize=(14, 3.6 * n_rows), squeeze=False)
