@@ -506,5 +506,6 @@ def test_firmware_given_a_file_is_one_line(tmp_path, cmd):
 
 @pytest.mark.parametrize("cmd", [("sil", "--baud", "9600"), ("sil", "--pil-timeout", "3"),
                                  ("selftest", "--targets", "host", "--baud", "9600")])
-def test_link_options_without_a_pil_link_are_refused(cmd):
-    one_line_error(run_cli(*cmd, check=False), "to a PIL link only")
+def test_link_options_without_a_pil_link_are_refused(cmd, tmp_path):
+    # a folder that does not exist: were the option not refused first, the error would name it
+    one_line_error(run_cli(*cmd, "--firmware", tmp_path / "none", check=False), "to a PIL link only")

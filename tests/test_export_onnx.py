@@ -182,7 +182,7 @@ def test_hardware_network_metadata_declares_its_plant_delay_and_expert(tmp_path)
     m.rotation = "positive"
     m.profile, m.computation_delay = "hardware", True
     m.plant = SystemParams(Ts=28e-6, L=3e-3, C=45e-6, Vdc=510.0, Vref=220.0, f=50.0, R_f=0.05).to_dict()
-    m.expert = {"kind": "fsmpc", "delay_comp": True, "horizon": 2}
+    m.expert = {"kind": "fsmpc", "horizon": 2, "lambda_u": 10.0}     # delay_comp not recorded: on, as annmpc runs it
     meta, doc, model = _exported_meta(m.check(), tmp_path / "hw.onnx")
     assert model.inputs == 13
     _check_inputs(meta, model)
@@ -195,8 +195,9 @@ def test_hardware_network_metadata_declares_its_plant_delay_and_expert(tmp_path)
     assert "rotation" not in json.loads(meta["plant_units"])
     assert json.loads(meta["computation_delay"]) is True is model.computation_delay
     expert = json.loads(meta["expert"])
-    assert expert == model.expert and expert["horizon"] == 2 and expert["delay_comp"] is True
+    assert expert == model.expert and expert["horizon"] == 2
     for text in ("hardware network", "one plant only", "Ts = 28 us", "L = 3 mH", "C = 45 uF", "Vdc = 510 V",
-                 "Vref = 220 V", "f = 50 Hz", "one period late", "horizon 2", "delay compensation on"):
+                 "Vref = 220 V", "f = 50 Hz", "one period late",
+                 "labelled by FS-MPC horizon 2, delay compensation, switching effort 10"):
         assert text in meta["use"], text
     assert meta["use"] in doc and "switch states 0/1" in doc

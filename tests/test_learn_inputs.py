@@ -9,6 +9,7 @@ import pytest
 from annmpc.cli import main
 from annmpc.learn.dataset import Dataset
 from annmpc.physics.conditions import training_conditions
+from conftest import one_line_error_rc
 
 FEATURES8 = ("if_alpha", "if_beta", "vc_alpha", "vc_beta", "io_alpha", "io_beta", "vref_alpha", "vref_beta")
 
@@ -20,13 +21,6 @@ def _main(capsys, *args):
         rc = e.code
     out = capsys.readouterr()
     return rc, out.out, out.err
-
-
-def _one_line_error(rc, err, *needles):
-    assert rc == 2, err
-    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
-    for n in needles:
-        assert n in err, err
 
 
 def _fake_paper_dataset(root, n=5, nan_at=None, target_nan_at=None):
@@ -63,14 +57,14 @@ def test_a_nan_in_the_paper_files_is_one_line_naming_file_and_column(tmp_path, c
     args = {"dataset": ("--out", tmp_path / "p.npz"), "train": ("--out", tmp_path / "m.json", "--epochs", "2"),
             "verify-expert": ()}[command]
     rc, out, err = _main(capsys, command, "--paper-dataset", d, *args)
-    _one_line_error(rc, err, "Sample8.mat", "column 2", "Samples_8(4, 3)", "non-finite")
+    one_line_error_rc(rc, err, "Sample8.mat", "column 2", "Samples_8(4, 3)", "non-finite")
     assert out == "" and sorted(p.name for p in tmp_path.iterdir()) == ["paper"]
 
 
 def test_a_nan_in_the_targets_is_named_too(tmp_path, capsys):
     d = _fake_paper_dataset(tmp_path / "paper", target_nan_at=(70, 0, 4))
     rc, _, err = _main(capsys, "dataset", "--paper-dataset", d, "--out", tmp_path / "p.npz")
-    _one_line_error(rc, err, "TargetSample70.mat", "column 4")
+    one_line_error_rc(rc, err, "TargetSample70.mat", "column 4")
     assert not (tmp_path / "p.npz").exists()
 
 
@@ -97,11 +91,11 @@ def test_a_missing_paper_dataset_does_not_exist(tmp_path, capsys, command):
     args = {"dataset": ("--out", tmp_path / "p.npz"), "train": ("--out", tmp_path / "m.json"),
             "verify-expert": ()}[command]
     rc, _, err = _main(capsys, command, "--paper-dataset", tmp_path / "nonexist", *args)
-    _one_line_error(rc, err, "nonexist", "does not exist")
+    one_line_error_rc(rc, err, "nonexist", "does not exist")
     assert "not the paper dataset" not in err and list(tmp_path.iterdir()) == []
     (tmp_path / "elsewhere").mkdir()            # a folder without the published layout
     rc, _, err = _main(capsys, command, "--paper-dataset", tmp_path / "elsewhere", *args)
-    _one_line_error(rc, err, "is not the paper dataset", "Input_8Features")
+    one_line_error_rc(rc, err, "is not the paper dataset", "Input_8Features")
 
 
 def _tiny_dataset(path, n):
@@ -116,7 +110,7 @@ def _tiny_dataset(path, n):
 def test_train_refuses_a_dataset_too_small_to_split(tmp_path, capsys, n):
     ds = _tiny_dataset(tmp_path / "d.npz", n)
     rc, out, err = _main(capsys, "train", "--dataset", ds, "--out", tmp_path / "m.json", "--epochs", "2")
-    _one_line_error(rc, err, f"{n} samples", "need at least 6")
+    one_line_error_rc(rc, err, f"{n} samples", "need at least 6")
     assert out == "" and not (tmp_path / "m.json").exists()
 
 
@@ -137,11 +131,11 @@ def test_train_refuses_to_overwrite_the_datasets_summary(tmp_path, capsys):
     summary = (tmp_path / "c.json").read_text()
     for out in (tmp_path / "c.json", tmp_path / "." / "c.json"):
         rc, _, err = _main(capsys, "train", "--dataset", tmp_path / "c.npz", "--out", out, "--epochs", "2")
-        _one_line_error(rc, err, "--out", "summary of --dataset")
+        one_line_error_rc(rc, err, "--out", "summary of --dataset")
         assert (tmp_path / "c.json").read_text() == summary
     (tmp_path / "c.json").unlink()          # the summary's path is refused even when the file is gone
     rc, _, err = _main(capsys, "train", "--dataset", tmp_path / "c.npz", "--out", tmp_path / "c.json")
-    _one_line_error(rc, err, "summary of --dataset")
+    one_line_error_rc(rc, err, "summary of --dataset")
     assert not (tmp_path / "c.json").exists()
     rc, _, err = _main(capsys, "train", "--dataset", tmp_path / "c.npz", "--out", tmp_path / "model.json",
                        "--epochs", "2", "--hidden", "2")

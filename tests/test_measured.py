@@ -83,3 +83,19 @@ def test_missing_measured_file(fw, tmp_path):
     r = run_cli("budget", "--firmware", fw, "--out", tmp_path / "b", "--no-m4", "--no-measure", "--measured",
                 tmp_path / "nope.json", check=False)
     assert r.returncode == 2 and "not found" in r.stderr
+
+
+def test_one_device_under_both_labels_is_compared_once(fw, tmp_path):
+    """'f28335' (files before 25 Dec 2026) and 'pil:f28335' (selftest's PIL label since) name one
+    device: a file holding both for one controller compares the first and lists the second."""
+    f = tmp_path / "m.json"
+    f.write_text(json.dumps(_report(fw, [("annmpc_mpc_q32", "f28335", "cycles", 640),
+                                         ("annmpc_mpc_q32", "pil:f28335", "cycles", 650)])))
+    data = budget.collect(fw, measure=False, m4=False)
+    measured.merge_measured(data, measured.load_measured(f))
+    assert data["measured"]["compared"] == ["annmpc_mpc_q32"]
+    (second,) = data["measured"]["not_compared"]
+    assert second["target"] == "pil:f28335" and "second measurement" in second["reason"]
+    row = next(r for r in data["controllers"] if r["name"] == "annmpc_mpc_q32" and r["variant"] == "default")
+    assert row["measured"]["cycles_max"] == 640
+    assert measured.device("PIL:F28335") == "f28335" == measured.device("f28335")

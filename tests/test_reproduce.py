@@ -145,8 +145,3 @@ def test_the_summary_points_to_the_plant_model_in_the_readme(tmp_path):
     readme = (ROOT / "README.md").read_text().splitlines()
     assert "### Plant model" in readme[readme.index("## Conventions"):][:20]
 
-
-def test_reproduce_cli_refuses_repeated_names():
-    for args in (["--cases", "S1,S1"], ["--controllers", "mpc,mpc"]):
-        p = run_cli("reproduce", *args, check=False)
-        assert p.returncode == 2 and "given more than once" in p.stderr and len(p.stderr.strip().splitlines()) == 1

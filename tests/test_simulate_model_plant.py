@@ -258,3 +258,14 @@ def test_a_case_whose_load_is_replaced_says_so():
     p = run_cli("simulate", "--case", "RL", "--load", "resistive", "--t-end", "0.11")
     assert p.stdout.startswith("mpc: RL's plant, R = 100 ohm;"), p.stdout
     assert _sim("--case", "RL", "--t-end", "0.11")["case_load_replaced"] is False
+
+
+def test_firmware_names_a_vref_below_the_rated_one():
+    from types import SimpleNamespace
+
+    from annmpc.cli.firmware import _rated
+    m = _hardware_model()
+    assert _rated(m, SimpleNamespace(Vref=220.0)) == " (rated)"
+    assert _rated(m, SimpleNamespace(Vref=150.0)) == " (rated 220 V)"
+    m.plant = {k: v for k, v in PLANT.items() if k != "Vref"}
+    assert _rated(m, SimpleNamespace(Vref=150.0)) == ""

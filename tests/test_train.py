@@ -1,4 +1,5 @@
 """annmpc.train: split, initialisation, gradient, early stopping, determinism, model files."""
+import json
 import math
 
 import numpy as np
@@ -58,21 +59,38 @@ def test_train_refuses_an_explicit_split_with_an_empty_part(tiny):
         train(tiny, TrainConfig(hidden=2, epochs=1), split=(np.arange(n - 1), np.array([], int), np.array([n - 1])))
 
 
-@pytest.mark.parametrize("where", ["weight", "metric"])
-def test_model_writer_refuses_non_finite_numbers(tmp_path, where):
+def _model():
     from annmpc.control.ann import ANNModel
     rng = np.random.default_rng(0)
     m = ANNModel.mlp(rng.normal(size=(3, 8)), rng.normal(size=3), rng.normal(size=(7, 3)), rng.normal(size=7),
                      -np.ones(8), np.ones(8))
-    m.meta = {"training": {"metrics": {"val_accuracy": 0.5}}}
-    if where == "weight":
+    m.meta = {"training": {"metrics": {"val_accuracy": 0.5, "scg": {"final_lambda": 0.0}}}}
+    return m
+
+
+@pytest.mark.parametrize("where", ["weights.layers[1].W[4][2]", "scaling.x_max[3]"])
+def test_model_writer_refuses_a_non_finite_network(tmp_path, where):
+    m = _model()
+    if where.startswith("weights"):
         m.layers[1].W[4, 2] = np.inf
     else:
-        m.meta["training"]["metrics"]["val_accuracy"] = math.nan
+        m.x_max = m.x_max.copy()
+        m.x_max[3] = np.nan
     with pytest.raises(ConfigError, match="non-finite") as e:
         m.save(tmp_path / "m.json")
-    assert ("weights.layers[1].W[4][2]" if where == "weight" else "training.metrics.val_accuracy") in str(e.value)
+    assert where in str(e.value)
     assert not (tmp_path / "m.json").exists()
+
+
+def test_model_writer_writes_non_finite_diagnostics_as_null(tmp_path):
+    """SCG's lambda may overflow in a long run that ends on max epochs: the network is fine, the
+    diagnostic is written as null (standard JSON: json.loads with parse_constant would fail on NaN)."""
+    m = _model()
+    m.meta["training"]["metrics"]["scg"]["final_lambda"] = math.inf
+    m.save(tmp_path / "m.json")
+    text = (tmp_path / "m.json").read_text()
+    d = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
+    assert d["training"]["metrics"]["scg"]["final_lambda"] is None
 
 
 def test_nguyen_widrow_like_initnw():

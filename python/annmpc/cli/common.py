@@ -152,9 +152,14 @@ LOAD_OPTIONS = (("--load", "load"), ("--R", "R"), ("--L-load", "L_load"), ("--R-
                 ("--R-s", "R_s"), ("--L-s", "L_s"))
 
 
+def load_options_given(a) -> list:
+    """The load options (LOAD_OPTIONS' flags) given on the command line."""
+    return [f for f, dest in LOAD_OPTIONS if getattr(a, dest, None) is not None]
+
+
 def refuse_load_options(a, why: str) -> None:
     """A one-line error when a command that does not use the load was given a load option."""
-    given = [f for f, dest in LOAD_OPTIONS if getattr(a, dest, None) is not None]
+    given = load_options_given(a)
     if given:
         raise UsageError(f"{', '.join(given)}: {why}")
 
@@ -299,10 +304,11 @@ MPC_FLAGS = (("--delay-comp", "delay_comp"), ("--horizon", "horizon"), ("--measu
 
 
 def mpc_flags_given(a) -> list:
-    """The FS-MPC flags given on the command line (a value other than MPCOptions()'s)."""
+    """The FS-MPC flags given on the command line (a value other than MPCOptions()'s), read from
+    the parsed values as they are: an out-of-range one counts as given, not as an error."""
     from ..control.mpc import MPCOptions
-    opts, unset = mpc_options_from_args(a), MPCOptions()
-    return [flag for flag, field in MPC_FLAGS if getattr(opts, field) != getattr(unset, field)]
+    unset = MPCOptions()
+    return [flag for flag, field in MPC_FLAGS if getattr(a, field) != getattr(unset, field)]
 
 
 def mpc_options_from_args(a):

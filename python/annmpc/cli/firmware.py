@@ -7,7 +7,8 @@ from pathlib import Path
 
 from ..errors import ConfigError
 from .common import (DEFAULT_CACHE, DEFAULT_FIRMWARE, MPC_FLAGS, UsageError, a_or_an, add_mpc_args, add_plant_args,
-                     int_in, mpc_options_from_args, plant_from_args, print_json, refuse_load_options, si_value)
+                     int_in, mpc_flags_given, mpc_options_from_args, plant_from_args, print_json,
+                     refuse_load_options, si_value)
 
 PAPER_MARGIN = 2.0           # fixed-point ANN: declared input range = training range x margin
 HARDWARE_MARGIN = 1.5
@@ -35,6 +36,14 @@ def _hardware_spec(a, params):
     return hardware_spec_from(params, horizon=a.horizon, lambda_u=a.lambda_u, rated_R=a.rated_R, hidden=a.hidden,
                               dagger_rounds=a.dagger_rounds, seed=a.seed or 0, features=a.features,
                               max_fail=a.max_fail, epochs=a.epochs, targets=a.targets)
+
+
+def _rated(model, params) -> str:
+    """' (rated)' after a hardware network's Vref when it is its rated one, ' (rated X V)' below it."""
+    rated = (model.plant or {}).get("Vref")
+    if not isinstance(rated, (int, float)) or isinstance(rated, bool):
+        return ""
+    return " (rated)" if abs(params.Vref - rated) <= 1e-9 * rated else f" (rated {rated:g} V)"
 
 
 def training_record(meta: dict) -> tuple:
@@ -101,10 +110,9 @@ def cmd_firmware(a) -> int:
     mpc = mpc_options_from_args(a)
     if model.profile == "hardware":
         # the firmware's FS-MPC is the network's own expert: an MPC option that contradicts it is refused
-        expert = MPCOptions.from_dict({"delay_comp": True, **(model.expert or {})})
-        unset = MPCOptions()
-        clash = [flag for flag, field in MPC_FLAGS
-                 if getattr(mpc, field) != getattr(unset, field) and getattr(mpc, field) != getattr(expert, field)]
+        expert = model.expert_options() or MPCOptions(delay_comp=True)
+        given = mpc_flags_given(a)
+        clash = [flag for flag, field in MPC_FLAGS if flag in given and getattr(mpc, field) != getattr(expert, field)]
         if clash:
             raise UsageError(f"{', '.join(clash)}: the firmware's FS-MPC is the hardware network's own expert "
                              f"(horizon {expert.horizon}, lambda_u {expert.lambda_u:g}, measured io "
@@ -146,7 +154,7 @@ def cmd_firmware(a) -> int:
         return 0
     print(f"wrote {len(manifest['files']) + 1} files to {a.out}/ (manifest.json lists them)")
     print(f"  plant: Ts = {params.Ts * 1e6:g} us, L = {params.L * 1e3:g} mH, C = {params.C * 1e6:g} uF, "
-          f"Vdc = {params.Vdc:g} V, Vref = {params.Vref:g} V{' (rated)' if model.plant else ''}; model {mpath} ({model.shape_text}, {model.profile} profile"
+          f"Vdc = {params.Vdc:g} V, Vref = {params.Vref:g} V{_rated(model, params)}; model {mpath} ({model.shape_text}, {model.profile} profile"
           + (f", test accuracy {test_acc:.4f} against its expert" if test_acc is not None else "") + ")")
     wn = max(len(c["name"]) for c in manifest["controllers"])
     wt = max(len(c["title"]) for c in manifest["controllers"])      # the columns fit the longest title

@@ -61,11 +61,11 @@ def cmd_selftest(a) -> int:
     targets = _targets(a.targets)
     if a.out:
         check_out_file(a.out, "--out", suffix=".json")
-    check_pil_link_args(a)
     if "pil" in targets and not a.port:
         raise UsageError("--targets pil needs --port PORT")
     if a.port and "pil" not in targets:
         raise UsageError("--port is for --targets pil")
+    check_pil_link_args(a)                      # after: '--targets pil --baud 9600' lacks its --port
     link = None
     try:
         if a.port:

@@ -144,8 +144,8 @@ LEGEND = ("  C src: fw = the firmware's own C, regen = its FS-MPC regenerated fo
 
 
 def _expert_text(o: dict) -> str:
-    return (f"horizon {o.get('horizon', 1)}" + (", delay compensation" if o.get("delay_comp") else "")
-            + (f", lambda_u {o['lambda_u']:g}" if o.get("lambda_u") else ""))
+    from ..control.mpc import MPCOptions
+    return MPCOptions.from_dict(o).describe()
 
 
 def _progress(total: int, disable: bool):

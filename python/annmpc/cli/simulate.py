@@ -18,6 +18,7 @@ from .common import (
     add_plant_args,
     firmware_model,
     int_in,
+    load_options_given,
     mpc_flags_given,
     mpc_options_from_args,
     plant_from_args,
@@ -56,7 +57,7 @@ def cmd_simulate(a) -> int:
                   progress=_progress_bar(sim.n_samples(params, t_end), a.json))
     wall = time.perf_counter() - t0
     out = sim.summary(res, thd_start=a.thd_start)
-    load_given = bool(case) and any(getattr(a, dest, None) is not None for _f, dest in LOAD_OPTIONS)
+    load_given = bool(case) and bool(load_options_given(a))
     shown = f"{case}'s plant" if load_given else case       # the case's load replaced by the load options
     out.update({"controller": ctrl_info, "case": case, "case_load_replaced": load_given, "params": params.to_dict(), "load": load_to_dict(load),
                 "t_end_s": t_end, "computation_delay": delay, "from_model": taken, "samples": int(len(res.t)),

@@ -128,9 +128,8 @@ def use_rule(model: ANNModel) -> str:
     when = ("its decision from the sample at k is applied one period late, from k+1 (computation_delay)"
             if model.computation_delay
             else "trained for decisions applied at once, within the sample (computation_delay false)")
-    ex = model.expert
-    expert = "" if not ex else (f"; labelled by FS-MPC horizon {ex.get('horizon', 1)}, delay compensation "
-                                f"{'on' if ex.get('delay_comp', False) else 'off'}")
+    ex = model.expert_options()
+    expert = "" if ex is None else f"; labelled by FS-MPC {ex.describe()}"
     return f"{model.profile} network: {where}; {when}{expert}"
 
 

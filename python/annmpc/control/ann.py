@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
+from ..physics.params import RANGES as PARAM_RANGES
 from ..physics.params import ROTATIONS
 from ..physics.vectors import SWITCH_STATES
 from . import features as feat
@@ -225,16 +226,28 @@ class ANNModel:
             **self.meta,
         }
 
+    def expert_options(self):
+        """The FS-MPC options of the expert the network imitates (control.mpc.MPCOptions), or None:
+        a recorded expert, delay-compensated unless it says otherwise (as a hardware network is)."""
+        if not self.expert:
+            return None
+        from .mpc import MPCOptions
+        return MPCOptions.from_dict({"delay_comp": True, **self.expert})
+
+    # the parts of model.json that compute the network: a non-finite number there is refused
+    NETWORK_KEYS = ("scaling", "weights", "plant")
+
     def save(self, path) -> None:
-        """Write model.json; a NaN or an infinity anywhere (weights, scaling, metrics) is refused:
-        JSON has no such numbers, and no reader could load the file."""
-        from ..fileio import write_json
+        """Write model.json as standard JSON. A NaN or an infinity in the network itself (weights,
+        scaling, declared plant) is refused: no controller could run it. In the free-form
+        metadata (training diagnostics such as SCG's final lambda, which may overflow) one is
+        written as null, as every annmpc JSON writes it (fileio.jsonable)."""
+        from ..fileio import jsonable, write_json
         d = self.to_json()
-        bad = _non_finite_at(d)
+        bad = _non_finite_at({k: d[k] for k in self.NETWORK_KEYS})
         if bad is not None:
-            raise ConfigError(f"{path}: not written: the model holds a non-finite number at {bad[0]} ({bad[1]}), "
-                              "which JSON cannot store")
-        write_json(path, d)
+            raise ConfigError(f"{path}: not written: the network holds a non-finite number at {bad[0]} ({bad[1]})")
+        write_json(path, jsonable(d))
 
 
 def _non_finite_at(obj, where: str = ""):
@@ -445,23 +458,24 @@ class ANNController:
 
 
 # ------------------------------------------------------------------ using a model where it belongs
-PLANT_KEYS = (("Ts", "s"), ("L", "H"), ("C", "F"), ("Vdc", "V"), ("f", "Hz"))
+# (key, unit) of the plant fields a declared plant is compared on; the units are SystemParams' own
+PLANT_KEYS = tuple((k, PARAM_RANGES[k][3]) for k in ("Ts", "L", "C", "Vdc", "f"))
 # compared too when the plant declares them (R_f, the filter's series resistance, may be 0)
-OPTIONAL_PLANT_KEYS = (("R_f", "ohm"),)
+OPTIONAL_PLANT_KEYS = (("R_f", PARAM_RANGES["R_f"][3]),)
 PLANT_UNITS = dict(PLANT_KEYS + OPTIONAL_PLANT_KEYS)
 
 
 def plant_mismatch(declared: dict, actual) -> str | None:
     """The first PLANT_KEYS entry (then OPTIONAL_PLANT_KEYS' the plant declares) on which
-    ``actual`` (a dict, or SystemParams) differs from the plant a network declares (relative 1e-9,
-    absolute 1e-12 about 0), or None. A key ``actual`` lacks counts as equal."""
+    ``actual`` (a dict, or SystemParams) differs from the plant a network declares (relative 1e-9;
+    absolute 1e-12 where the declared value is 0), or None. A key ``actual`` lacks counts as equal."""
     get = actual.get if isinstance(actual, dict) else (lambda k, d: getattr(actual, k, d))
     keys = [k for k, _u in PLANT_KEYS] + [k for k, _u in OPTIONAL_PLANT_KEYS
                                           if isinstance(declared.get(k), (int, float))
                                           and not isinstance(declared.get(k), bool)]
     for key in keys:
         want, got = float(declared[key]), float(get(key, declared[key]))
-        if abs(want - got) > max(1e-9 * abs(want), 1e-12):
+        if abs(want - got) > (1e-9 * abs(want) if want != 0 else 1e-12):
             return key
     return None
 

@@ -83,6 +83,13 @@ class MPCOptions:
         """The options of a recorded dict (a manifest's, a model's expert); other keys ignored."""
         return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
 
+    def describe(self) -> str:
+        """'horizon 3, delay compensation, switching effort 10, measured io': what differs from the
+        paper's expert, for people."""
+        return (f"horizon {self.horizon}" + (", delay compensation" if self.delay_comp else "")
+                + (f", switching effort {self.lambda_u:g}" if self.lambda_u else "")
+                + (", measured io" if self.measured_io else ""))
+
 
 _SWITCH_COUNTS = np.asarray(SWITCH_COUNTS, dtype=float)
 

@@ -128,7 +128,8 @@ class TrainConfig:
                     "epochs": self.epochs, "max_fail": self.max_fail, "batch": "full",
                     "precondition": self.precondition, **soft}
         return {**soft, "name": self.optimizer, "precondition": self.precondition,
-                "lr": self.lr or DEFAULT_LR[self.optimizer], "min_grad": self.min_grad,
+                "lr": self.lr or DEFAULT_LR[self.optimizer],
+                **({"min_grad": self.min_grad} if self.optimizer == "lbfgs" else {}),     # adam does not use it
                 "epochs": self.epochs, "max_fail": self.max_fail,
                 "batch": self.batch_size if self.optimizer == "adam" else "full",
                 **({"max_iter_per_epoch": LBFGS_ITERS, "history_size": 100, "line_search": "strong_wolfe"}

@@ -3,7 +3,7 @@
 FILE.json is the self-test's report (schema ``annmpc.selftest/1``, what ``annmpc selftest
 --json`` / ``--out`` writes; on a board: ``annmpc selftest --targets pil --port PORT``, whose
 target is "pil:" and the name the PIL target reports, "pil:f28335" for the SCI-A build; a file
-of before Dec 2026 says "f28335"). Its ``results`` rows
+written before 25 Dec 2026 says "f28335"). Its ``results`` rows
 hold, per controller and target, the ``steps`` run, the ``mismatches`` against the golden
 vectors, the ``unit`` of the cycle hook (``cycles``, ``ns``, ``instructions``, ``ticks``) and
 ``per_step`` {min, mean, max}. Only rows of the budget's own target measured in ``cycles`` can be
@@ -78,6 +78,12 @@ def load_measured(path) -> dict:
     return d
 
 
+def device(target: str) -> str:
+    """The device a row was measured on: its target without the ``pil:`` of a PIL link
+    (selftest's ``pil:f28335`` since 25 Dec 2026, ``f28335`` before), lower case."""
+    return str(target).lower().removeprefix("pil:")
+
+
 def _count(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
@@ -95,12 +101,14 @@ def merge_measured(data: dict, measured: dict, source: str = "", firmware_sha256
         why = None
         if r is None:
             why = "not a controller of this firmware"
-        elif m["target"].lower().removeprefix("pil:") != target:     # a board's rows: pil:<its name>
+        elif device(m["target"]) != target:                  # a board's rows: pil:<its name>
             why = f"measured on {m['target']} ({m['unit']}), not the budget's target {target}"
         elif m["unit"] != "cycles":
             why = f"unit {m['unit']}, not CPU cycles"
         elif not m["steps"]:
             why = "not run (steps = 0)"
+        elif m["controller"] in compared:               # e.g. 'f28335' (older files) beside 'pil:f28335'
+            why = f"a second measurement on the budget's target (the first row of {m['controller']} is compared)"
         if why:
             other.append({"controller": m["controller"], "target": m["target"], "reason": why})
             continue

@@ -45,8 +45,9 @@ def heading(controller: str) -> str:
 
 
 def mpc_standin():
-    """The network handed to the generator for an FS-MPC-only folder (generate() renders the ANN
-    controllers too; only annmpc_mpc_q32 is built and run, so the weights do not matter)."""
+    """The network the generator's signature asks for when it writes an FS-MPC-only folder
+    (controllers=("annmpc_mpc_q32",): no ANN C is rendered, so its weights reach no output; the
+    folder's manifest still describes this 8-5-7 stand-in, with an empty sha256)."""
     from ..control.features import PAPER_8
     from .budget import synthetic_model
     return synthetic_model(PAPER_8, 5)

@@ -248,7 +248,7 @@ class PILLink:
 
     def selftest(self, manifest: dict) -> tuple:
         """(rows, target info) of annmpc_selftest_run on the target (verify.selftest's format)."""
-        from .selftest import RESULT_FIELDS, row
+        from .selftest import RESULT_FIELDS, pil_label, row
         old, self.timeout = self.timeout, max(self.timeout, 30.0)          # the whole self-test runs first
         try:
             b = self.request(P.PIL_SELFTEST, what="self-test")
@@ -258,7 +258,7 @@ class PILLink:
         rows = []
         for i in range(n):
             raw = dict(zip(RESULT_FIELDS, res.unpack_from(b, 1 + res.size * i)))
-            rows.append(row(manifest, self.controllers[i]["name"], self.target, raw,
+            rows.append(row(manifest, self.controllers[i]["name"], pil_label(self.target), raw,
                             P.CYCLE_UNITS.get(raw["unit"], "?")))
         return rows, {"port": self.port, "target": self.target, "unit": self.unit}
 
@@ -296,7 +296,8 @@ class PILController(CControllerBase):
 
     def measurements(self) -> dict:
         c = self.cycles
-        return {"target": self.link.target, "unit": self.link.unit, "steps": len(c),
+        from .selftest import pil_label
+        return {"target": pil_label(self.link.target), "unit": self.link.unit, "steps": len(c),
                 "min": min(c) if c else None, "max": max(c) if c else None,
                 "mean": sum(c) / len(c) if c else None}
 

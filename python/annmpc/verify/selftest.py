@@ -140,8 +140,7 @@ def run_selftest(directory, targets=("host", "cortex-m4"), *, pil=None, work=Non
                 elif t == "pil":
                     if pil is None:
                         raise ConfigError("target pil needs a serial port (--port)")
-                    r, i = pil.selftest(m)
-                    r = [{**x, "target": pil_label(pil.target)} for x in r]
+                    r, i = pil.selftest(m)                  # rows labelled pil:<name> by the link
                 else:
                     raise ConfigError(f"unknown target {t!r} (have: {', '.join(TARGETS)})")
             except MeasureError as e:
