@@ -35,7 +35,7 @@ def test_plant_range_edges_are_accepted():
 def test_reproduce_rejects_bad_workers_before_building_anything(tmp_path):
     cache, out = tmp_path / "cache", tmp_path / "out"
     p = run_cli("reproduce", "--cases", "S1", "--workers", "-3", "--cache", cache, "--out", out, check=False)
-    one_line_error(p, "--workers", "1..64", "-3")
+    one_line_error(p, "--workers", "0..64", "-3")
     assert not cache.exists() and not out.exists()
 
 

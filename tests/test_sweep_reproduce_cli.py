@@ -149,6 +149,12 @@ def test_every_option_of_sweep_and_reproduce_has_help(command):
     sub = next(a for a in build_parser(command)._actions if isinstance(a, argparse._SubParsersAction))
     actions = {a.option_strings[0]: a for a in sub.choices[command]._actions if a.option_strings}
     assert [o for o, a in actions.items() if not a.help] == []
-    assert "1..64" in actions["--workers"].help         # the range --workers takes (0 is refused)
+    assert "0..64" in actions["--workers"].help         # the range --workers takes (0 and 1: in this process)
     text = " ".join(run_cli(command, "--help").stdout.split())
-    assert "worker processes, 1..64" in text
+    assert "worker processes, 0..64" in text
+
+
+def test_workers_0_runs_in_this_process_as_for_dataset(files, capsys):
+    """`--workers 0` is annmpc dataset's in-process run; sweep takes it the same way (as 1)."""
+    rc = main(["sweep", "--conditions", "swc.json", "--workers", "0", "--out", "o0.json"])
+    assert rc == 0 and len(json.loads(Path("o0.json").read_text())["rows"]) == 1

@@ -18,14 +18,16 @@ DEFAULT_FIGURES = "S1,S20,S33,S49"          # drawn for those of them that are r
 
 def _add_engine_args(p) -> None:
     g = p.add_argument_group("sweep engine")
-    g.add_argument("--workers", type=int_in(1, 64), default=2,
-                   help="worker processes, 1..64 (default 2; 1 = in-process)")
+    g.add_argument("--workers", type=int_in(0, 64), default=2,
+                   help="worker processes, 0..64 (default 2; 0 or 1: in this process, as for annmpc dataset)")
     g.add_argument("--dask-scheduler", metavar="ADDRESS",
                    help="run the tasks on a Dask distributed cluster (tcp://host:8786) instead")
 
 
 def _check_scheduler(a) -> None:
-    """With --dask-scheduler: the scheduler answers, checked before any work (training, C)."""
+    """With --dask-scheduler: the scheduler answers, checked before any work (training, C).
+    --workers 0 means in this process, as 1 does (annmpc dataset's convention)."""
+    a.workers = max(1, a.workers)
     if a.dask_scheduler:
         from ..report.sweep import check_scheduler
         check_scheduler(a.dask_scheduler)
