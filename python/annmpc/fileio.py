@@ -25,6 +25,11 @@ DEFAULT_FIRMWARE = Path("firmware_c") / "generated"      # what `make firmware` 
 PLOT_FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff")
 
 
+def is_number(v) -> bool:
+    """A number read from JSON or TOML: an int or a float, not a bool (which Python counts as an int)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 # ---------------------------------------------------------------- output paths, checked before the work
 def regenerate_hint(folder) -> str:
     """How to (re)generate the firmware folder ``folder``: `make firmware` for the default one in
@@ -89,7 +94,8 @@ def _inside_generated(path, name: str, *, include_self: bool) -> None:
                               "write it elsewhere")
 
 
-def _same_file(a: Path, b: Path) -> bool:
+def same_file(a, b) -> bool:
+    """Whether ``a`` and ``b`` name one file (when one does not exist yet: the same absolute path)."""
     try:
         return os.path.samefile(a, b)
     except OSError:                 # one of them does not exist (yet): compare the paths
@@ -106,7 +112,7 @@ def check_out_file(path, flag: str = "", *, suffix: str | None = None, inputs=()
     if p.is_dir():
         raise ConfigError(f"{name} is a directory")
     for in_flag, in_path in inputs:
-        if in_path is not None and _same_file(p, Path(in_path)):
+        if in_path is not None and same_file(p, Path(in_path)):
             raise ConfigError(f"{name} is the file {in_flag} reads: writing it would destroy the input")
     if suffix is not None and p.suffix.lower() != suffix:
         raise ConfigError(f"{name}: the file name must end in {suffix}")

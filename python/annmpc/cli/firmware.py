@@ -40,8 +40,9 @@ def _hardware_spec(a, params):
 
 def _rated(model, params) -> str:
     """' (rated)' after a hardware network's Vref when it is its rated one, ' (rated X V)' below it."""
+    from ..fileio import is_number
     rated = (model.plant or {}).get("Vref")
-    if not isinstance(rated, (int, float)) or isinstance(rated, bool):
+    if not is_number(rated):
         return ""
     return " (rated)" if abs(params.Vref - rated) <= 1e-9 * rated else f" (rated {rated:g} V)"
 
@@ -54,7 +55,8 @@ def training_record(meta: dict) -> tuple:
     rounds = get(get(meta, "hardware"), "rounds")
     rounds = rounds if isinstance(rounds, list) and rounds and all(isinstance(r, dict) for r in rounds) else None
     acc = get(rounds[-1] if rounds else get(get(meta, "training"), "metrics"), "test_accuracy")
-    ok = isinstance(acc, (int, float)) and not isinstance(acc, bool) and 0.0 <= acc <= 1.0
+    from ..fileio import is_number
+    ok = is_number(acc) and 0.0 <= acc <= 1.0
     return rounds, (float(acc) if ok else None)
 
 
@@ -154,7 +156,8 @@ def cmd_firmware(a) -> int:
         return 0
     print(f"wrote {len(manifest['files']) + 1} files to {a.out}/ (manifest.json lists them)")
     print(f"  plant: Ts = {params.Ts * 1e6:g} us, L = {params.L * 1e3:g} mH, C = {params.C * 1e6:g} uF, "
-          f"Vdc = {params.Vdc:g} V, Vref = {params.Vref:g} V{_rated(model, params)}; model {mpath} ({model.shape_text}, {model.profile} profile"
+          f"Vdc = {params.Vdc:g} V, Vref = {params.Vref:g} V{_rated(model, params)}; model {mpath} "
+          f"({model.shape_text}, {model.profile} profile"
           + (f", test accuracy {test_acc:.4f} against its expert" if test_acc is not None else "") + ")")
     wn = max(len(c["name"]) for c in manifest["controllers"])
     wt = max(len(c["title"]) for c in manifest["controllers"])      # the columns fit the longest title

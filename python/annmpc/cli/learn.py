@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import time
-
-import os
 from pathlib import Path
 
 from .common import UsageError, comma_list, int_in, print_json, si_value
@@ -56,14 +54,6 @@ def cmd_dataset(a) -> int:
 
 
 # ---------------------------------------------------------------------------- train
-def _same_path(a, b) -> bool:
-    """The same file (one of them may not exist yet: then the same absolute path)."""
-    try:
-        return os.path.samefile(a, b)
-    except OSError:
-        return os.path.abspath(a) == os.path.abspath(b)
-
-
 def _hidden_list(text: str) -> list:
     try:
         hs = [int(x) for x in comma_list(text)]
@@ -94,12 +84,12 @@ def _check_optimizer_options(a) -> None:
 
 
 def cmd_train(a) -> int:
-    from ..fileio import check_out_file, check_plot
+    from ..fileio import check_out_file, check_plot, same_file
     from ..learn.train import TrainConfig, grid_search
     from ..report.plots import plot_history
     if a.dataset:
         summary = Path(a.dataset).with_suffix(".json")      # where `annmpc dataset` writes its summary
-        if _same_path(a.out, summary):
+        if same_file(a.out, summary):
             raise UsageError(f"--out {a.out} is the summary of --dataset {a.dataset} (annmpc dataset writes it "
                              "beside the .npz): writing the model there would destroy it; choose another name")
     out = check_out_file(a.out, "--out", suffix=".json", inputs=[("--dataset", a.dataset)])

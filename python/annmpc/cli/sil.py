@@ -81,8 +81,9 @@ def print_table(report: dict, out=sys.stdout) -> None:
         ann = [r for r in rows if "thd_expert" in r]
         ok = a["ann_thd_within_1_1x_expert"]
         v1 = a["ann_v1_within_3pct"]
-        print(f"ANN C against its expert (FS-MPC {_expert_text(report['mpc_options'])}, the same plant and "
-              f"realism): THD <= 1.1 x the expert's on {sum(ok.values())}/{len(ok)}, fundamental within 3 % of "
+        from ..control.mpc import MPCOptions
+        print(f"ANN C against its expert (FS-MPC {MPCOptions.from_dict(report['mpc_options']).describe()}, the "
+              f"same plant and realism): THD <= 1.1 x the expert's on {sum(ok.values())}/{len(ok)}, fundamental within 3 % of "
               f"Vref on {sum(v1.values())}/{len(v1)}", file=out)
         for r in ann:
             print(f"  {_short(r['controller']):<8} {r['case']:<22} THD C {r['thd_c']:.3f} %  expert "
@@ -141,11 +142,6 @@ LEGEND = ("  C src: fw = the firmware's own C, regen = its FS-MPC regenerated fo
           "float32 rounding bound); agree float / exact: the C against the float design / the float64 "
           "network with exact tanh; THD C / py: the C in the loop / Python in the loop; dTHD: their relative "
           "difference")
-
-
-def _expert_text(o: dict) -> str:
-    from ..control.mpc import MPCOptions
-    return MPCOptions.from_dict(o).describe()
 
 
 def _progress(total: int, disable: bool):
@@ -219,14 +215,11 @@ def cmd_sil(a) -> int:
     if a.delay is None and delay:
         print("sil: --delay on: the network was trained for a DSP that applies each decision one period "
               "late (--no-delay to refuse)", file=sys.stderr)
-    if link is not None:
-        try:
+    bar = None
+    try:                                        # from here on the link is closed whatever happens
+        if link is not None:
             print(f"sil: {_pil_estimate(cases, names, link, a, by_loads)}", file=sys.stderr)
-        except BaseException:
-            link.close()
-            raise
-    bar, cb = _progress(total, a.no_progress)
-    try:
+        bar, cb = _progress(total, a.no_progress)
         report = sil.run_sil(fw, cases, names, t_end=a.t_end, apply=a.apply, realism=realism,
                              thd_windows=a.thd_windows,
                              progress=cb, keep_sims=bool(a.plot), backend=backend)

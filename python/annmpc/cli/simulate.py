@@ -59,8 +59,8 @@ def cmd_simulate(a) -> int:
     out = sim.summary(res, thd_start=a.thd_start)
     load_given = bool(case) and bool(load_options_given(a))
     shown = f"{case}'s plant" if load_given else case       # the case's load replaced by the load options
-    out.update({"controller": ctrl_info, "case": case, "case_load_replaced": load_given, "params": params.to_dict(), "load": load_to_dict(load),
-                "t_end_s": t_end, "computation_delay": delay, "from_model": taken, "samples": int(len(res.t)),
+    out.update({"controller": ctrl_info, "case": case, "case_load_replaced": load_given, "params": params.to_dict(),
+                "load": load_to_dict(load), "t_end_s": t_end, "computation_delay": delay, "from_model": taken, "samples": int(len(res.t)),
                 "wall_s": wall})
     if a.save:
         _save_npz(a.save, res, out)
@@ -136,12 +136,12 @@ def _from_model(a, model, where, fw_plant=None) -> tuple:
     from types import SimpleNamespace
 
     from ..control.ann import check_use
+    from ..fileio import is_number
     from ..physics.params import SystemParams
     out = {}
     if model.plant and not a.case:
         given = plant_overrides(a)
-        declared = {k: model.plant[k] for k in _PLANT_FIELDS
-                    if isinstance(model.plant.get(k), (int, float)) and not isinstance(model.plant.get(k), bool)}
+        declared = {k: model.plant[k] for k in _PLANT_FIELDS if is_number(model.plant.get(k))}
         # the values the run will have, unchecked: the network's refusal names the option that
         # contradicts it rather than a consequence (say --Vdc 250: the rated Vref above 2/3 Vdc)
         check_use(model, SimpleNamespace(**{**SystemParams().to_dict(), **declared, **given}), where=where)
@@ -186,8 +186,8 @@ def _load_options(load) -> str:
 def _taken_text(taken: dict, source: str, rated: bool) -> str:
     from ..physics.params import RANGES
     from ..physics.units import fmt_si
-    items = [f"{k} = {fmt_si(v, RANGES[k][3])}" + (" (rated)" if k == "Vref" and rated else "") for k, v in taken.items()
-             if k in _PLANT_FIELDS and not (k == "R_f" and v == 0)]
+    items = [f"{k} = {fmt_si(v, RANGES[k][3])}" + (" (rated)" if k == "Vref" and rated else "")
+             for k, v in taken.items() if k in _PLANT_FIELDS and not (k == "R_f" and v == 0)]
     if taken.get("computation_delay"):
         items.append("--computation-delay")
     return f"simulate: as {source}: {', '.join(items)}"

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
+from ..fileio import is_number
 from ..physics.params import RANGES as PARAM_RANGES
 from ..physics.params import ROTATIONS
 from ..physics.vectors import SWITCH_STATES
@@ -258,8 +259,6 @@ def _non_finite_at(obj, where: str = ""):
         items = ((f"{where}[{i}]", v) for i, v in enumerate(obj))
     elif isinstance(obj, (float, np.floating)) and not math.isfinite(obj):
         return where, float(obj)
-    elif isinstance(obj, np.ndarray) and obj.dtype.kind == "f" and not np.all(np.isfinite(obj)):
-        return where, float(obj[~np.isfinite(obj)][0])
     else:
         return None
     for k, v in items:
@@ -338,7 +337,7 @@ def model_from_json(d, where: str = "model") -> ANNModel:
     y = {}
     for key, default in (("y_min", -1.0), ("y_max", 1.0)):
         v = sc.get(key, default)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not abs(v) <= Y_LIMIT:
+        if not (is_number(v) and abs(v) <= Y_LIMIT):
             raise ConfigError(f"{where}: scaling {key} must be a number within +-{Y_LIMIT:g}, got {v!r}")
         y[key] = float(v)
     delay = d.get("computation_delay", False)
@@ -376,7 +375,7 @@ def _plant(p, where: str):
         raise ConfigError(f"{where}: plant must be an object (Ts, L, C, Vdc, f), got {p!r}")
     for key in [k for k, _u in PLANT_KEYS] + (["Vref"] if "Vref" in p else []):
         v = p.get(key)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+        if not (is_number(v) and math.isfinite(v) and v > 0):
             raise ConfigError(f"{where}: plant {key} must be a positive number, got {v!r}")
     return p
 
@@ -470,9 +469,7 @@ def plant_mismatch(declared: dict, actual) -> str | None:
     ``actual`` (a dict, or SystemParams) differs from the plant a network declares (relative 1e-9;
     absolute 1e-12 where the declared value is 0), or None. A key ``actual`` lacks counts as equal."""
     get = actual.get if isinstance(actual, dict) else (lambda k, d: getattr(actual, k, d))
-    keys = [k for k, _u in PLANT_KEYS] + [k for k, _u in OPTIONAL_PLANT_KEYS
-                                          if isinstance(declared.get(k), (int, float))
-                                          and not isinstance(declared.get(k), bool)]
+    keys = [k for k, _u in PLANT_KEYS] + [k for k, _u in OPTIONAL_PLANT_KEYS if is_number(declared.get(k))]
     for key in keys:
         want, got = float(declared[key]), float(get(key, declared[key]))
         if abs(want - got) > (1e-9 * abs(want) if want != 0 else 1e-12):

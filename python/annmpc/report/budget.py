@@ -28,6 +28,7 @@ import tomllib
 from pathlib import Path
 
 from ..errors import ConfigError
+from ..fileio import is_number
 
 DEFAULT_TARGET = "f28335"
 HORIZONS = (1, 2, 3)                             # FS-MPC horizons the report generates and measures
@@ -95,7 +96,7 @@ MEMORY_RANGES = {"flash_wait_states": (0.0, 1e3), "flash_fpu_speed_factor": (1e-
 
 
 def _number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    return is_number(v) and math.isfinite(v)
 
 
 def check_target(t: dict, path) -> None:

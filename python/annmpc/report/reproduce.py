@@ -139,19 +139,16 @@ def prepare_firmware(models: dict, fw_root: Path, controllers) -> None:
 
 
 # ------------------------------------------------------------------ tables and report
-LOAD_COLUMNS = ("R_ohm", "R_nl_ohm", "C_nl_uF", "R_s_ohm", "L_s_uH")
-
-
 def load_values(load) -> dict:
     """The load's values as Table III gives them (R; R_NL, C_NL of the diode bridge), and the
     bridge's source impedance (ours: the paper's had none); None where they do not apply."""
-    d = dict.fromkeys(LOAD_COLUMNS)
-    if hasattr(load, "R_nl"):
-        d.update(R_nl_ohm=load.R_nl, C_nl_uF=round(load.C_nl * 1e6, 6), R_s_ohm=load.R_s,
-                 L_s_uH=round(load.L_s * 1e6, 6))
-    elif hasattr(load, "R"):
-        d["R_ohm"] = load.R
-    return d
+    from ..physics.loads import load_to_dict
+    d = load_to_dict(load)
+
+    def micro(k):                               # F, H -> uF, uH
+        return None if k not in d else round(d[k] * 1e6, 6)
+    return {"R_ohm": d.get("R"), "R_nl_ohm": d.get("R_nl"), "C_nl_uF": micro("C_nl"), "R_s_ohm": d.get("R_s"),
+            "L_s_uH": micro("L_s")}
 
 
 def load_cell(r: dict) -> str:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import ConfigError
-from ..fileio import MANIFEST_SCHEMA, prune_build_dirs, regenerate_hint, touch
+from ..fileio import MANIFEST_SCHEMA, is_number, prune_build_dirs, regenerate_hint, touch
 
 DEFAULT_CFLAGS = ("-std=c99", "-O2")
 _LOADED: dict = {}
@@ -96,7 +96,7 @@ def _check_manifest_shape(m: dict, where: str, fix: str) -> None:
         dbg = c["debug"]
         if not (isinstance(dbg.get("field"), str) and isinstance(dbg.get("length"), int) and dbg["length"] > 0
                 and all(isinstance(s, str) for s in c["sources"])
-                and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in c["input_range"])):
+                and all(is_number(x) for x in c["input_range"])):
             raise bad(f"controllers[{i}] debug / sources / input_range")
 
 

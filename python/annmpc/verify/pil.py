@@ -10,6 +10,7 @@ sha256 is not the manifest's, a port that cannot be opened or that closes.
 from __future__ import annotations
 
 import math
+import os
 import struct
 import time
 from pathlib import Path
@@ -34,6 +35,12 @@ LONG_LINK_S = 600.0                         # an estimate above this gets a hint
 
 class PILError(ConfigError):
     """A PIL link failure (reported as one line)."""
+
+
+def pil_label(name) -> str:
+    """The ``target`` of a row measured over a PIL link (sil --pil, selftest --targets pil):
+    ``pil:`` + the name the target reports in its handshake (``pil:f28335``, ``pil:host``)."""
+    return f"pil:{name}"
 
 
 def frame(seq: int, typ: int, payload: bytes = b"") -> bytes:
@@ -119,7 +126,7 @@ class PILLink:
         try:
             ser = serial.Serial(port, baud, timeout=timeout, write_timeout=timeout)
         except (serial.SerialException, OSError, ValueError) as e:
-            import os             # pyserial repeats the port and errno in its message: the errno's text suffices
+            # pyserial repeats the port and errno in its message: the errno's text suffices
             why = os.strerror(e.errno) if isinstance(getattr(e, "errno", None), int) else _first_line(e)
             raise PILError(f"cannot open serial port {port}: {why}") from None
         link = cls(ser, port, manifest, timeout)
@@ -248,7 +255,7 @@ class PILLink:
 
     def selftest(self, manifest: dict) -> tuple:
         """(rows, target info) of annmpc_selftest_run on the target (verify.selftest's format)."""
-        from .selftest import RESULT_FIELDS, pil_label, row
+        from .selftest import RESULT_FIELDS, row
         old, self.timeout = self.timeout, max(self.timeout, 30.0)          # the whole self-test runs first
         try:
             b = self.request(P.PIL_SELFTEST, what="self-test")
@@ -296,7 +303,6 @@ class PILController(CControllerBase):
 
     def measurements(self) -> dict:
         c = self.cycles
-        from .selftest import pil_label
         return {"target": pil_label(self.link.target), "unit": self.link.unit, "steps": len(c),
                 "min": min(c) if c else None, "max": max(c) if c else None,
                 "mean": sum(c) / len(c) if c else None}
@@ -307,7 +313,6 @@ class PILBackend:
 
     def __init__(self, link: PILLink, fw):
         self.link, self.fw = link, fw
-        from .selftest import pil_label
         self.target = pil_label(link.target)
 
     def __call__(self, built, name: str) -> PILController:

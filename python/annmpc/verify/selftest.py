@@ -119,11 +119,6 @@ def run_m4(m: dict, d: Path, work: Path) -> tuple:
                   "note": "emulated (unicorn): DWT_CYCCNT reads count instructions, not cycles"}
 
 
-def pil_label(name) -> str:
-    """The ``target`` of a PIL row: ``pil:`` + the name the target reports (verify.pil.PILBackend's)."""
-    return f"pil:{name}"
-
-
 def run_selftest(directory, targets=("host", "cortex-m4"), *, pil=None, work=None) -> dict:
     """The report of ``annmpc selftest``; ``pil``: an open verify.pil.PILLink for target "pil"."""
     m, d = kit(directory)
@@ -140,7 +135,7 @@ def run_selftest(directory, targets=("host", "cortex-m4"), *, pil=None, work=Non
                 elif t == "pil":
                     if pil is None:
                         raise ConfigError("target pil needs a serial port (--port)")
-                    r, i = pil.selftest(m)                  # rows labelled pil:<name> by the link
+                    r, i = pil.selftest(m)                  # rows labelled pil:<name> (verify.pil.pil_label)
                 else:
                     raise ConfigError(f"unknown target {t!r} (have: {', '.join(TARGETS)})")
             except MeasureError as e:
