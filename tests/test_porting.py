@@ -227,6 +227,18 @@ def test_f28335_example_compiles_under_the_shim(kit, tmp_path):
     assert (ex / "F28335_annmpc.cmd").is_file() and "ramfuncs" in (ex / "F28335_annmpc.cmd").read_text()
 
 
+def test_f28335_example_opens_sci_a_at_the_hosts_default_baud():
+    """`annmpc sil --pil PORT` and `selftest --port PORT` without --baud talk at the rate the
+    example's main.c opens SCI-A at (one constant on the host, codegen.porting.PIL_BAUD)."""
+    from annmpc.codegen import porting
+    from annmpc.verify.pil import PILLink
+    import inspect
+    main = (ROOT / "firmware_c" / "f28335_example" / "main.c").read_text()
+    rates = re.findall(r"annmpc_pil_scia_init\(\s*\w+\s*,\s*(\d+)UL\s*\)", main)
+    assert rates == [str(porting.PIL_BAUD)], rates
+    assert inspect.signature(PILLink.open).parameters["baud"].default == porting.PIL_BAUD
+
+
 def test_f28335_isr_warns_when_its_controller_is_not_built_for_the_one_period_delay(kit, kit_options, tmp_path):
     """The example ISR applies each decision at the start of the next period: annmpc_board.h says
     which controllers are built for that (the FS-MPC with --delay-comp, a network trained with the

@@ -10,6 +10,7 @@ import re
 import sys
 from pathlib import Path
 
+from ..codegen.pil_protocol import PIL_BAUD, PIL_TIMEOUT_S
 from ..errors import ConfigError
 from ..fileio import DEFAULT_FIRMWARE, jsonable
 from ..physics.loads import RECT_LS_DEFAULT, RECT_RS_DEFAULT, RL, OpenCircuit, Rectifier, Resistive
@@ -324,7 +325,6 @@ def add_pil_link_args(g) -> None:
                    help=f"PIL: seconds to wait for each reply (default {PIL_TIMEOUT_S:g})")
 
 
-PIL_BAUD, PIL_TIMEOUT_S = 115200, 2.0
 
 
 def check_pil_link_args(a) -> None:

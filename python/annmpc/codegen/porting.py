@@ -10,6 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
+# the PIL protocol's constants, re-exported: verify.pil (the host side) reads them as porting's
+from .pil_protocol import (PIL_BAUD, PIL_HELLO, PIL_MAX_IN, PIL_NAK, PIL_NAK_CODES,  # noqa: F401
+                           PIL_REPLY, PIL_RESET, PIL_SELFTEST, PIL_SOF, PIL_STEP, PIL_TARGET_NAME_LEN,
+                           PIL_TIMEOUT_S, PIL_VERSION)
 from .qformat import c_float, c_int, float32_fits
 from .render import environment, firmware_dir, render
 
@@ -17,15 +21,6 @@ PORTING_HEADERS = ("annmpc_cycles.h",)
 PORTING_FILES = ("annmpc_golden.h", "annmpc_selftest.h", "annmpc_selftest.c", "annmpc_pil_target.h",
                  "annmpc_pil_target.c", "annmpc_board.h") + PORTING_HEADERS
 
-# ---- the PIL protocol (see README "PIL"); verify.pil is the host side
-PIL_VERSION = 1
-PIL_SOF = 0xA5
-PIL_HELLO, PIL_RESET, PIL_STEP, PIL_SELFTEST = 0x01, 0x02, 0x03, 0x04
-PIL_REPLY = 0x80                 # reply type = request type | PIL_REPLY
-PIL_NAK = 0x7F
-PIL_NAK_CODES = {1: "CRC mismatch", 2: "bad length", 3: "unknown message type", 4: "bad controller index"}
-PIL_MAX_IN = 33                  # largest host -> target payload (STEP: index + 8 x 4 bytes)
-PIL_TARGET_NAME_LEN = 16
 # The F28335 example's largest flash range for const data (F28335_annmpc.cmd, FLASHFGH: sectors
 # H, G and F, 3 x 32K words). annmpc_selftest.c's golden tables are one input section unless the
 # compiler splits them (--gen_data_subsections), and the linker splits an output section only

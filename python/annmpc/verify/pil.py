@@ -118,7 +118,8 @@ class PILLink:
         self.controllers: list = []
 
     @classmethod
-    def open(cls, port: str, manifest: dict, *, baud: int = 115200, timeout: float = 2.0) -> "PILLink":
+    def open(cls, port: str, manifest: dict, *, baud: int = P.PIL_BAUD,
+             timeout: float = P.PIL_TIMEOUT_S) -> "PILLink":
         try:
             import serial
         except ImportError:
