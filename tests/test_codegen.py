@@ -474,6 +474,15 @@ def test_horizon_three_debug_costs_and_manifest(firmware):
         assert len(cc.debug()) == 343 and np.allclose(cc.debug(), J, rtol=1e-4, atol=1e-3)
 
 
+def test_mpc_headers_name_their_expert_as_the_tool_does(firmware):
+    """The generated FS-MPC's title is MPCOptions.describe of its options (measured io included)."""
+    for name in ("h2_libm", "h3_delay_lambda", "h3_io"):
+        d, _m, opts = firmware[name]
+        for h in ("annmpc_mpc_f32.h", "annmpc_mpc_q32.h"):
+            assert f"FS-MPC {opts.mpc.describe()}," in (d / h).read_text(), (name, h)
+    assert "measured io" in (firmware["h3_io"][0] / "annmpc_mpc_f32.h").read_text()
+
+
 def test_manifest_lists_everything(firmware):
     d = firmware["h1"][0]
     m = json.loads((d / "manifest.json").read_text())

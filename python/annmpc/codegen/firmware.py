@@ -83,8 +83,8 @@ def _title(c: dict) -> str:
     if c["kind"] == "ann":
         what = f"ANN {c['shape']}"
     else:
-        what = f"FS-MPC horizon {c['horizon']}" + (", delay compensation" if c["delay_comp"] else "") + \
-            (f", switching effort {c['lambda_u']:g}" if c["lambda_u"] else "")
+        what = "FS-MPC " + MPCOptions(horizon=c["horizon"], delay_comp=c["delay_comp"], lambda_u=c["lambda_u"],
+                                      measured_io=c.get("measured_io", False)).describe()
     return what + (", float32" if c["arithmetic"] == "float32" else f", fixed point ({c.get('width', 32)}-bit)")
 
 
