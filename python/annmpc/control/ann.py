@@ -14,7 +14,7 @@ Schema ``annmpc.model/2`` (arrays as nested JSON lists, row-major):
   scaling:      {method: "mapminmax", x_min: [n], x_max: [n], y_min: -1, y_max: 1}
   weights:      {layers: [{W: [out][in], b: [out]}, ...]}   (layer 1 acts on *scaled* inputs)
   rotation:     reference rotation of the data it was trained on ("positive" | "paper")
-  profile:      "paper" | "hardware" | "imported" (what the network is for; DESIGN.md)
+  profile:      "paper" | "hardware" | "imported" (what the network is for; README "Two profiles")
   expert:       the FS-MPC options that labelled its data (or null)
   plant:        the SystemParams it was trained for (hardware profile; null for the paper's
                 network, which spans several plants)

@@ -3,7 +3,7 @@ receives each period and the little it remembers, in Python and in the generated
 
 Vocabulary (a model lists any of these, in its own order, each at most once):
 
-* the 8 measurements of DESIGN.md at sample k: ``if_alpha ... vref_beta``;
+* the 8 measurements of README "Conventions" at sample k: ``if_alpha ... vref_beta``;
 * the same 8 one sample earlier, ``<name>_prev`` (zeros at k = 0);
 * the switch states of the vector being applied, ``sa_applied``, ``sb_applied``, ``sc_applied``
   (0 or 1 each): the controller's previous decision, which a DSP applies during the current

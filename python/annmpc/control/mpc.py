@@ -200,7 +200,7 @@ def decide(model: MPCModel, options: MPCOptions, i_f, v_c, io, vref, applied=Non
 
 
 class FSMPC:
-    """Stateful FS-MPC controller: ``step(x8)`` with x8 in the DESIGN.md input order."""
+    """Stateful FS-MPC controller: ``step(x8)`` with x8 in the input order of README "Conventions"."""
 
     kind = "fsmpc"
 
@@ -278,7 +278,7 @@ def label_features(features: np.ndarray, params: SystemParams,
                    options: MPCOptions = MPCOptions(), applied=None) -> np.ndarray:
     """Recompute the expert's labels of one recorded run, vectorised over its columns.
 
-    ``features`` has shape (8, N) (DESIGN.md order, columns = consecutive samples from k = 0).
+    ``features`` has shape (8, N) (the order of README "Conventions", columns = consecutive samples from k = 0).
     Delay compensation and the switching term need the vector the controller held at each
     sample (``FSMPC.applied``: the decision of k-1, the zero vector 6 at k = 0). Without
     ``applied`` it is the expert's own previous label (the expert drove the run), resolved

@@ -1,7 +1,7 @@
 """Closed-loop simulation: plant + controller, sample by sample.
 
-At each sampling instant k (t = k Ts) the controller receives the 8 measurements in DESIGN.md
-order and returns a vector index; the plant applies that vector from k on (or from k+1 with
+At each sampling instant k (t = k Ts) the controller receives the 8 measurements in the order of README
+"Conventions" and returns a vector index; the plant applies that vector from k on (or from k+1 with
 ``computation_delay``, as on a DSP that finishes its computation within the period).
 """
 from __future__ import annotations
@@ -147,7 +147,7 @@ def thd_windows(res: SimResult, *, thd_start: float = 0.07, windows: int = 1, cy
 
 
 def summary(res: SimResult, *, thd_start: float = 0.07, cycles: int = 2, fmax: float = 2000.0) -> dict:
-    """The headline numbers of a run (metrics as DESIGN.md defines them)."""
+    """The headline numbers of a run (metrics as README "Metrics" defines them)."""
     from . import metrics
     p = res.params
     tu, va = cycle_grid(res.t_fine, res.vc_fine.real, p.f)   # phase a = Re(vc)
