@@ -46,7 +46,7 @@ def _repeated(items) -> list:
     return out
 
 
-def parse_cases(text: str, flag: str = "--cases") -> list:
+def parse_table3_cases(text: str, flag: str = "--cases") -> list:
     """--cases (--figures): Table III case names, each once (a one-line UsageError saying what is
     taken: the training conditions T1..T70 that other commands take are not Table III cases)."""
     from ..physics.conditions import TEST_CASES, parse_case_list
@@ -74,7 +74,7 @@ def parse_cases(text: str, flag: str = "--cases") -> list:
 def cmd_reproduce(a) -> int:
     from ..learn.pipeline import ensure_model
     from ..report.reproduce import ALL_CONTROLLERS, check_outputs, networks_needed, run_reproduce
-    cases = parse_cases(a.cases)
+    cases = parse_table3_cases(a.cases)
     controllers = tuple(comma_list(a.controllers))
     if not controllers:
         raise UsageError(f"--controllers is empty (choose from {', '.join(ALL_CONTROLLERS)})")
@@ -89,7 +89,7 @@ def cmd_reproduce(a) -> int:
     if a.paper_dataset and "ann_paper" not in controllers:
         raise UsageError("--paper-dataset trains the network of controller ann_paper: add ann_paper to "
                          "--controllers (without it the dataset would not be read)")
-    asked = parse_cases(a.figures, "--figures") if a.figures else []
+    asked = parse_table3_cases(a.figures, "--figures") if a.figures else []
     if a.figures != DEFAULT_FIGURES and any(c not in cases for c in asked):     # the default: those run of it
         raise UsageError(f"--figures {', '.join(c for c in asked if c not in cases)}: not among the cases run "
                          "(add them to --cases)")
