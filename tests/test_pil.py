@@ -14,6 +14,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 pytest.importorskip("serial")
+from annmpc.codegen import pil_protocol as proto  # noqa: E402
 from annmpc.codegen import porting as P  # noqa: E402
 from annmpc.verify import cases, firmware, lockstep, pil, selftest  # noqa: E402
 from annmpc.verify.cbuild import read_manifest  # noqa: E402
@@ -237,8 +238,8 @@ def test_closed_port_and_missing_port(kit):
 
 def test_frame_and_crc_match_the_target():
     assert P.crc16(b"123456789") == 0x29B1                  # the CRC-16/CCITT-FALSE check value
-    f = pil.frame(7, P.PIL_HELLO)
-    assert f[0] == P.PIL_SOF and f[1:5] == bytes([0, 0, 7, P.PIL_HELLO]) and len(f) == 7
+    f = pil.frame(7, proto.PIL_HELLO)
+    assert f[0] == proto.PIL_SOF and f[1:5] == bytes([0, 0, 7, proto.PIL_HELLO]) and len(f) == 7
 
 
 # ---------------------------------------------------------------- the host's sequence check, over a fake port
@@ -247,7 +248,7 @@ def _reply_frame(seq: int, typ: int, payload: bytes = b"") -> bytes:
     header bytes after SOF and the payload), not with pil.frame."""
     import struct
     body = struct.pack("<HBB", len(payload), seq & 0xFF, typ) + payload
-    return bytes([P.PIL_SOF]) + body + struct.pack("<H", P.crc16(body))
+    return bytes([proto.PIL_SOF]) + body + struct.pack("<H", P.crc16(body))
 
 
 class FakeSerial:
@@ -259,7 +260,7 @@ class FakeSerial:
         self.written = self.consumed = 0
 
     def write(self, data: bytes) -> int:
-        assert data[0] == P.PIL_SOF and len(data) == 7 + int.from_bytes(data[1:3], "little")
+        assert data[0] == proto.PIL_SOF and len(data) == 7 + int.from_bytes(data[1:3], "little")
         seq, typ = data[3], data[4]
         self.requests.append((seq, typ, data[5:-2]))
         self.rx += self.answer(seq, typ)
@@ -290,14 +291,14 @@ def test_step_bytes_are_the_bytes_on_the_wire():
     """pil.step_bytes counts what a STEP exchange really writes and reads."""
     import struct
     reply = struct.pack("<BBIH", 0, 5, 1234, 7) + struct.pack("<7i", *range(7))
-    link, ser = _fake_link(lambda seq, typ: _reply_frame(seq, typ | P.PIL_REPLY, reply))
+    link, ser = _fake_link(lambda seq, typ: _reply_frame(seq, typ | proto.PIL_REPLY, reply))
     link.controllers = [{"name": "annmpc_mpc_q32", "debug_length": 7, "float": False}]
     assert link.step(0, [0] * 8) == (5, 1234, list(range(7)))
     assert (ser.written, ser.consumed) == pil.step_bytes(7)
 
 
 def test_reply_frame_is_pil_frame():
-    typ = P.PIL_STEP | P.PIL_REPLY
+    typ = proto.PIL_STEP | proto.PIL_REPLY
     assert _reply_frame(9, typ, b"\x01\x02\x03") == pil.frame(9, typ, b"\x01\x02\x03")
     assert _reply_frame(300, typ) == pil.frame(300, typ)          # the number is one byte (300 & 0xFF)
 
@@ -311,14 +312,14 @@ def test_stale_replies_are_skipped(stale_seqs):
     """Frames of an earlier sequence number (their own payloads; one a NAK) are skipped: the reply
     with the request's number is the one returned."""
     def answer(seq, typ):
-        stale = b"".join(_reply_frame(s, P.PIL_NAK if i == 0 else typ | P.PIL_REPLY, b"\x02" if i == 0 else b"stale")
+        stale = b"".join(_reply_frame(s, proto.PIL_NAK if i == 0 else typ | proto.PIL_REPLY, b"\x02" if i == 0 else b"stale")
                          for i, s in enumerate(stale_seqs(seq)))
-        return stale + _reply_frame(seq, typ | P.PIL_REPLY, b"fresh" + bytes([seq]))
+        return stale + _reply_frame(seq, typ | proto.PIL_REPLY, b"fresh" + bytes([seq]))
     link, ser = _fake_link(answer)
-    assert link.request(P.PIL_RESET, b"\x00", what="reset") == b"fresh\x01"
+    assert link.request(proto.PIL_RESET, b"\x00", what="reset") == b"fresh\x01"
     link.seq = 0xFF                                      # the number wraps: 0 follows 255
-    assert link.request(P.PIL_STEP, b"\x03" + bytes(32), what="step") == b"fresh\x00"
-    assert [(s, t) for s, t, _ in ser.requests] == [(1, P.PIL_RESET), (0, P.PIL_STEP)]
+    assert link.request(proto.PIL_STEP, b"\x03" + bytes(32), what="step") == b"fresh\x00"
+    assert [(s, t) for s, t, _ in ser.requests] == [(1, proto.PIL_RESET), (0, proto.PIL_STEP)]
     assert ser.rx == b""                                 # every queued frame was consumed
 
 
@@ -326,11 +327,11 @@ def test_too_many_stale_replies_are_an_error():
     """STALE_LIMIT + 1 frames out of sequence (even with the right one queued after them): a
     one-line PILError naming the request and its sequence number, at once."""
     def answer(seq, typ):
-        stale = b"".join(_reply_frame(seq - 1 - i, typ | P.PIL_REPLY, b"stale") for i in range(pil.STALE_LIMIT + 1))
-        return stale + _reply_frame(seq, typ | P.PIL_REPLY, b"fresh")
+        stale = b"".join(_reply_frame(seq - 1 - i, typ | proto.PIL_REPLY, b"stale") for i in range(pil.STALE_LIMIT + 1))
+        return stale + _reply_frame(seq, typ | proto.PIL_REPLY, b"fresh")
     link, _ser = _fake_link(answer)
     link.seq = 41
-    msg = _one_line_error(lambda: link.request(P.PIL_STEP, b"\x00", what="step"), "out of sequence", limit=TIMEOUT)
+    msg = _one_line_error(lambda: link.request(proto.PIL_STEP, b"\x00", what="step"), "out of sequence", limit=TIMEOUT)
     assert "/dev/fake" in msg and "step, seq 42" in msg
 
 

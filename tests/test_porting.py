@@ -229,14 +229,14 @@ def test_f28335_example_compiles_under_the_shim(kit, tmp_path):
 
 def test_f28335_example_opens_sci_a_at_the_hosts_default_baud():
     """`annmpc sil --pil PORT` and `selftest --port PORT` without --baud talk at the rate the
-    example's main.c opens SCI-A at (one constant on the host, codegen.porting.PIL_BAUD)."""
-    from annmpc.codegen import porting
+    example's main.c opens SCI-A at (one constant on the host, codegen.pil_protocol.PIL_BAUD)."""
+    from annmpc.codegen import pil_protocol
     from annmpc.verify.pil import PILLink
     import inspect
     main = (ROOT / "firmware_c" / "f28335_example" / "main.c").read_text()
     rates = re.findall(r"annmpc_pil_scia_init\(\s*\w+\s*,\s*(\d+)UL\s*\)", main)
-    assert rates == [str(porting.PIL_BAUD)], rates
-    assert inspect.signature(PILLink.open).parameters["baud"].default == porting.PIL_BAUD
+    assert rates == [str(pil_protocol.PIL_BAUD)], rates
+    assert inspect.signature(PILLink.open).parameters["baud"].default == pil_protocol.PIL_BAUD
 
 
 def test_f28335_isr_warns_when_its_controller_is_not_built_for_the_one_period_delay(kit, kit_options, tmp_path):
@@ -363,7 +363,7 @@ def test_selftest_and_pil_target_under_sanitizers(kit_options, tmp_path):
     with valid frames (every reply a well-formed frame)."""
     from test_sanitizers import SAN_FLAGS, _compiler, _env
 
-    from annmpc.codegen import porting as P
+    from annmpc.codegen import pil_protocol as P
     from annmpc.verify import pil
     cc = _compiler(tmp_path)
     if cc is None:
@@ -448,7 +448,7 @@ def test_pil_target_drops_a_frame_with_a_line_error_and_serves_the_next(kit, tmp
     drops the frame in progress; the target then serves the next frame, so the link stays up
     (the host reports no reply for the lost one). Before, any negative byte ended serve() and the
     board's link was dead until a reset."""
-    from annmpc.codegen import porting as P
+    from annmpc.codegen import pil_protocol as P
     from annmpc.verify import pil
     exe = _line_error_target(kit, tmp_path)
     ins = struct.pack("<8i", *range(8))
@@ -471,7 +471,7 @@ def test_pil_target_naks_an_over_long_frame_and_stops_at_end_of_input_mid_frame(
     at once (its bytes are then searched for a start byte, as after any bad frame); the next frame
     is served; input that ends inside a frame ends serve() without a reply and without reading
     past it (the process exits 0)."""
-    from annmpc.codegen import porting as P
+    from annmpc.codegen import pil_protocol as P
     from annmpc.verify import pil
     exe = _line_error_target(kit, tmp_path)
     n = P.PIL_MAX_IN + 1

@@ -10,10 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-# the PIL protocol's constants, re-exported: verify.pil (the host side) reads them as porting's
-from .pil_protocol import (PIL_BAUD, PIL_HELLO, PIL_MAX_IN, PIL_NAK, PIL_NAK_CODES,  # noqa: F401
-                           PIL_REPLY, PIL_RESET, PIL_SELFTEST, PIL_SOF, PIL_STEP, PIL_TARGET_NAME_LEN,
-                           PIL_TIMEOUT_S, PIL_VERSION)
+from .pil_protocol import (PIL_HELLO, PIL_MAX_IN, PIL_NAK, PIL_REPLY, PIL_RESET, PIL_SELFTEST, PIL_SOF,
+                           PIL_STEP, PIL_TARGET_NAME_LEN, PIL_VERSION)
 from .qformat import c_float, c_int, float32_fits
 from .render import environment, firmware_dir, render
 

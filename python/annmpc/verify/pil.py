@@ -15,6 +15,7 @@ import struct
 import time
 from pathlib import Path
 
+from ..codegen import pil_protocol as proto
 from ..codegen import porting as P
 from ..errors import ConfigError
 from .cbuild import CControllerBase
@@ -45,7 +46,7 @@ def pil_label(name) -> str:
 
 def frame(seq: int, typ: int, payload: bytes = b"") -> bytes:
     body = HEAD.pack(len(payload), seq & 0xFF, typ) + payload
-    return bytes([P.PIL_SOF]) + body + CRC.pack(P.crc16(body))
+    return bytes([proto.PIL_SOF]) + body + CRC.pack(P.crc16(body))
 
 
 def frame_bytes(payload: int) -> int:
@@ -118,8 +119,8 @@ class PILLink:
         self.controllers: list = []
 
     @classmethod
-    def open(cls, port: str, manifest: dict, *, baud: int = P.PIL_BAUD,
-             timeout: float = P.PIL_TIMEOUT_S) -> "PILLink":
+    def open(cls, port: str, manifest: dict, *, baud: int = proto.PIL_BAUD,
+             timeout: float = proto.PIL_TIMEOUT_S) -> "PILLink":
         try:
             import serial
         except ImportError:
@@ -156,7 +157,7 @@ class PILLink:
 
     def resync(self) -> None:
         """Complete any frame a previous session left half-sent, then drop what the target answered."""
-        self._io("resync", self.ser.write, bytes(P.PIL_MAX_IN + 8))
+        self._io("resync", self.ser.write, bytes(proto.PIL_MAX_IN + 8))
         self._io("resync", self.ser.flush)
         time.sleep(0.05)
         self._io("resync", self.ser.reset_input_buffer)
@@ -174,7 +175,7 @@ class PILLink:
 
     def _receive(self, deadline: float, what: str) -> tuple:
         skipped = 0
-        while self._read(1, deadline, what)[0] != P.PIL_SOF:
+        while self._read(1, deadline, what)[0] != proto.PIL_SOF:
             skipped += 1
             if skipped > GARBAGE_LIMIT:
                 raise PILError(f"the PIL target on {self.port} sends no frames ({what}): {skipped} bytes without a "
@@ -197,23 +198,23 @@ class PILLink:
             rseq, rtyp, body = self._receive(deadline, what)
             if rseq != seq:
                 continue                                     # an earlier request's late answer
-            if rtyp == P.PIL_NAK:
+            if rtyp == proto.PIL_NAK:
                 code = body[0] if body else 0
                 raise PILError(f"the PIL target on {self.port} rejected {what}: "
-                               f"{P.PIL_NAK_CODES.get(code, f'error {code}')}"
+                               f"{proto.PIL_NAK_CODES.get(code, f'error {code}')}"
                                + (" (the frame was corrupted on the way to the target)" if code == 1 else ""))
-            if rtyp != typ | P.PIL_REPLY:
+            if rtyp != typ | proto.PIL_REPLY:
                 raise PILError(f"unexpected reply type 0x{rtyp:02X} from the PIL target ({what})")
             return body
         raise PILError(f"replies out of sequence from the PIL target on {self.port} ({what})")
 
     # ---- messages
     def hello(self) -> None:
-        b = self.request(P.PIL_HELLO, what="handshake")
+        b = self.request(proto.PIL_HELLO, what="handshake")
         try:
             version, sha, unit = b[0], b[1:33].hex(), b[33]
-            name = b[34:34 + P.PIL_TARGET_NAME_LEN].split(b"\0", 1)[0].decode("ascii")
-            o = 34 + P.PIL_TARGET_NAME_LEN
+            name = b[34:34 + proto.PIL_TARGET_NAME_LEN].split(b"\0", 1)[0].decode("ascii")
+            o = 34 + proto.PIL_TARGET_NAME_LEN
             n = b[o]
             o += 1
             ctls = []
@@ -224,8 +225,8 @@ class PILLink:
                 o += ln
         except (IndexError, struct.error, UnicodeDecodeError):
             raise PILError(f"malformed handshake from the PIL target on {self.port}") from None
-        if version != P.PIL_VERSION:
-            raise PILError(f"the PIL target speaks protocol {version}, annmpc {P.PIL_VERSION}: regenerate and reflash")
+        if version != proto.PIL_VERSION:
+            raise PILError(f"the PIL target speaks protocol {version}, annmpc {proto.PIL_VERSION}: regenerate and reflash")
         want = self.manifest.get("firmware_sha256")
         if sha != want:
             raise PILError(f"the PIL target runs firmware {sha[:16]}..., not the manifest's {str(want)[:16]}... "
@@ -239,14 +240,14 @@ class PILLink:
         raise PILError(f"the PIL target has no controller {name!r}")
 
     def reset(self, index: int) -> None:
-        self.request(P.PIL_RESET, bytes([index]), what="reset")
+        self.request(proto.PIL_RESET, bytes([index]), what="reset")
 
     def step(self, index: int, raw) -> tuple:
         """(decision, cycles, debug values) of one step on the target."""
         c = self.controllers[index]
         t = "f" if c["float"] else "i"
         ins = struct.pack(f"<{N_INPUTS}{t}", *raw)
-        b = self.request(P.PIL_STEP, bytes([index]) + ins, what="step")
+        b = self.request(proto.PIL_STEP, bytes([index]) + ins, what="step")
         try:
             _i, u, cycles, n = STEP_REPLY.unpack_from(b, 0)
             vals = list(struct.unpack_from(f"<{n}{t}", b, STEP_REPLY.size))
@@ -259,7 +260,7 @@ class PILLink:
         from .selftest import RESULT_FIELDS, row
         old, self.timeout = self.timeout, max(self.timeout, 30.0)          # the whole self-test runs first
         try:
-            b = self.request(P.PIL_SELFTEST, what="self-test")
+            b = self.request(proto.PIL_SELFTEST, what="self-test")
         finally:
             self.timeout = old
         n, res = b[0], _result_row()
