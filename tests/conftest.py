@@ -29,12 +29,7 @@ def run_cli(*args, check=True, timeout=600):
 def one_line_error(p, *needles):
     """A finished run_cli that failed as bad input must: exit status 2, one stderr line, no
     traceback, naming each of ``needles``; returns the line."""
-    assert p.returncode == 2, (p.returncode, p.stderr)
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
-    for n in needles:
-        assert n in lines[0], lines[0]
-    return lines[0]
+    return one_line_error_rc(p.returncode, p.stderr, *needles)
 
 
 def main_in_process(capsys, *args):

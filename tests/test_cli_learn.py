@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from annmpc.cli import main
-from conftest import run_cli
+from conftest import one_line_error_rc, run_cli
 
 SMALL_TOML = """
 [[conditions]]
@@ -30,11 +30,6 @@ def _main(capsys, *args):
         rc = e.code
     out = capsys.readouterr()
     return rc, out.out, out.err
-
-
-def _one_line_error(rc, err):
-    assert rc == 2, err
-    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
 
 
 def test_dataset_train_simulate_flow(tmp_path):
@@ -97,7 +92,7 @@ def test_dataset_usage_errors(tmp_path, capsys, args, message):
     if "--out" not in args:
         args += ["--out", str(tmp_path / "d.npz")]
     rc, _, err = _main(capsys, "dataset", *args)
-    _one_line_error(rc, err)
+    one_line_error_rc(rc, err)
     assert message in err
     assert not (tmp_path / "d.npz").exists() and not (tmp_path / "d.json").exists()
 
@@ -125,17 +120,17 @@ def test_dataset_usage_errors(tmp_path, capsys, args, message):
 ])
 def test_train_usage_errors(tmp_path, capsys, args, message):
     rc, _, err = _main(capsys, "train", "--dataset", tmp_path / "none.npz", *args)
-    _one_line_error(rc, err)
+    one_line_error_rc(rc, err)
     assert message in err
 
 
 def test_train_needs_one_source(tmp_path, capsys):
     rc, _, err = _main(capsys, "train")
-    _one_line_error(rc, err)
+    one_line_error_rc(rc, err)
     rc, _, err = _main(capsys, "train", "--dataset", "a.npz", "--paper-dataset", "b")
-    _one_line_error(rc, err)
+    one_line_error_rc(rc, err)
     rc, _, err = _main(capsys, "train", "--dataset", tmp_path / "missing.npz", "--out", tmp_path / "m.json")
-    _one_line_error(rc, err)
+    one_line_error_rc(rc, err)
     assert "not found" in err and not (tmp_path / "m.json").exists()
 
 
@@ -184,7 +179,7 @@ def test_corrupt_model_one_line_exit_2(tmp_path, capsys, kind):
         path.write_text(json.dumps(_bad(kind, _good_model(tmp_path))))   # json writes NaN/Infinity tokens
     rc, out, err = _main(capsys, "simulate", "--controller", "ann", "--model", path, "--case", "S1",
                          "--save", tmp_path / "w.npz")
-    _one_line_error(rc, err)
+    one_line_error_rc(rc, err)
     assert str(path) in err and not (tmp_path / "w.npz").exists()
 
 
@@ -229,7 +224,7 @@ def test_train_help_gives_scg_ranges(capsys):
 def test_train_accepts_each_optimizers_own_options(tmp_path, capsys, args):
     """The refusals above stop exactly the options of other optimisers: these get to the dataset."""
     rc, _, err = _main(capsys, "train", "--dataset", tmp_path / "none.npz", *args, "--out", tmp_path / "m.json")
-    _one_line_error(rc, err)
+    one_line_error_rc(rc, err)
     assert "not found" in err
 
 

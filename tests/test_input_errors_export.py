@@ -8,18 +8,15 @@ import numpy as np
 import pytest
 
 from annmpc.errors import ConfigError
-from conftest import ROOT, run_cli
+from conftest import ROOT, one_line_error, run_cli
 from gen_probe import random_model
 
 
 def _one_line_error(p, *needles):
-    assert p.returncode == 2, (p.returncode, p.stderr)
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    """conftest.one_line_error, and no warning (numpy's) on the way."""
+    line = one_line_error(p, *needles)
     assert "Warning" not in p.stderr and "np.float" not in p.stderr, p.stderr
-    for n in needles:
-        assert n in lines[0], lines[0]
-    return lines[0]
+    return line
 
 
 def _model_file(path, *, layer=0, W=None, b=None, model=None):
