@@ -325,8 +325,6 @@ def add_pil_link_args(g) -> None:
                    help=f"PIL: seconds to wait for each reply (default {PIL_TIMEOUT_S:g})")
 
 
-
-
 def check_pil_link_args(a) -> None:
     """The serial-link options: refused without a PIL port (``a.pil`` of sil, ``a.port`` of
     selftest), else their defaults filled in and the timeout's range checked."""

@@ -2,9 +2,9 @@
 
 Layout (the paper's, transposed to one row per controller sample): ``X`` (N, F) float64 with the
 network inputs at sample k, named by ``features`` (control.features): by default the 8 inputs in
-the order of README.md, section Conventions (the *measured* io, as the ANN sees it), optionally the same 8 at k-1 (zeros at k = 0:
-``delay_features``) and the switch states of the vector being applied (the expert's previous
-decision); ``y`` (N,) the expert's vector index 0..6;
+the order of README.md, section Conventions (the *measured* io, as the ANN sees it), optionally
+the same 8 at k-1 (zeros at k = 0: ``delay_features``) and the switch states of the vector
+being applied (the expert's previous decision); ``y`` (N,) the expert's vector index 0..6;
 ``cond_id`` (N,) the index of the row's condition in ``conditions``; ``t`` (N,) = k Ts. Rows of
 one condition are consecutive, k = 0..floor(t_end/Ts).
 
