@@ -32,14 +32,21 @@ def one_line_error(p, *needles):
     return one_line_error_rc(p.returncode, p.stderr, *needles)
 
 
-def main_in_process(capsys, *args):
-    """The CLI called in this process, as a user calls it: (exit status, stderr)."""
+def cli_in_process(capsys, *args):
+    """The CLI called in this process, as a user calls it: (exit status, stdout, stderr)."""
     from annmpc.cli import main
     try:
         rc = main([str(a) for a in args])
-    except SystemExit as e:
+    except SystemExit as e:          # argparse errors
         rc = e.code
-    return rc, capsys.readouterr().err
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def main_in_process(capsys, *args):
+    """:func:`cli_in_process` for a call whose stdout does not matter: (exit status, stderr)."""
+    rc, _out, err = cli_in_process(capsys, *args)
+    return rc, err
 
 
 def one_line_error_rc(rc, err, *needles):

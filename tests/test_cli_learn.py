@@ -4,8 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from annmpc.cli import main
-from conftest import one_line_error_rc, run_cli
+from conftest import cli_in_process, one_line_error_rc, run_cli
 
 SMALL_TOML = """
 [[conditions]]
@@ -20,16 +19,6 @@ t_end = 0.03
 params = { Ts = "30u", L = "3.5m", C = "50u", Vdc = 500, Vref = 200, rotation = "paper" }
 load = { kind = "resistive", R = 30 }
 """
-
-
-def _main(capsys, *args):
-    """In-process CLI call: (exit status, stdout, stderr)."""
-    try:
-        rc = main([str(a) for a in args])
-    except SystemExit as e:          # argparse errors
-        rc = e.code
-    out = capsys.readouterr()
-    return rc, out.out, out.err
 
 
 def test_dataset_train_simulate_flow(tmp_path):
@@ -56,7 +45,7 @@ def test_dataset_train_simulate_flow(tmp_path):
 
 
 def test_dataset_paper_import(paper_dataset, tmp_path, capsys):
-    rc, out, _ = _main(capsys, "dataset", "--paper-dataset", paper_dataset, "--only", "60",
+    rc, out, _ = cli_in_process(capsys, "dataset", "--paper-dataset", paper_dataset, "--only", "60",
                        "--out", tmp_path / "p.npz", "--json")
     s = json.loads(out)
     assert rc == 0 and s["samples"] == 217510 and s["source"] == "paper" and s["conditions"] == 60
@@ -68,7 +57,7 @@ def test_dataset_paper_import(paper_dataset, tmp_path, capsys):
 def test_dataset_human_output(tmp_path, capsys):
     conds = tmp_path / "c.json"
     conds.write_text(json.dumps([{"name": "x", "t_end": 0.005, "load": {"kind": "open"}}]))
-    rc, out, _ = _main(capsys, "dataset", "--conditions", conds, "--delay-features", "--out", tmp_path / "x.npz")
+    rc, out, _ = cli_in_process(capsys, "dataset", "--conditions", conds, "--delay-features", "--out", tmp_path / "x.npz")
     assert rc == 0 and "x 16 features" in out and "class shares" in out and "sha256" in out
     assert " from 1 condition (annmpc)" in out, out
 
@@ -91,7 +80,7 @@ def test_dataset_usage_errors(tmp_path, capsys, args, message):
     args = [str(where.get(a, a)) for a in args]
     if "--out" not in args:
         args += ["--out", str(tmp_path / "d.npz")]
-    rc, _, err = _main(capsys, "dataset", *args)
+    rc, _, err = cli_in_process(capsys, "dataset", *args)
     one_line_error_rc(rc, err)
     assert message in err
     assert not (tmp_path / "d.npz").exists() and not (tmp_path / "d.json").exists()
@@ -119,17 +108,17 @@ def test_dataset_usage_errors(tmp_path, capsys, args, message):
     (("--optimizer", "adam", "--min-grad", "0"), "--min-grad applies to --optimizer scg|lbfgs, not adam"),
 ])
 def test_train_usage_errors(tmp_path, capsys, args, message):
-    rc, _, err = _main(capsys, "train", "--dataset", tmp_path / "none.npz", *args)
+    rc, _, err = cli_in_process(capsys, "train", "--dataset", tmp_path / "none.npz", *args)
     one_line_error_rc(rc, err)
     assert message in err
 
 
 def test_train_needs_one_source(tmp_path, capsys):
-    rc, _, err = _main(capsys, "train")
+    rc, _, err = cli_in_process(capsys, "train")
     one_line_error_rc(rc, err)
-    rc, _, err = _main(capsys, "train", "--dataset", "a.npz", "--paper-dataset", "b")
+    rc, _, err = cli_in_process(capsys, "train", "--dataset", "a.npz", "--paper-dataset", "b")
     one_line_error_rc(rc, err)
-    rc, _, err = _main(capsys, "train", "--dataset", tmp_path / "missing.npz", "--out", tmp_path / "m.json")
+    rc, _, err = cli_in_process(capsys, "train", "--dataset", tmp_path / "missing.npz", "--out", tmp_path / "m.json")
     one_line_error_rc(rc, err)
     assert "not found" in err and not (tmp_path / "m.json").exists()
 
@@ -177,7 +166,7 @@ def test_corrupt_model_one_line_exit_2(tmp_path, capsys, kind):
         path.write_text("[1, 2, 3]")
     elif kind != "missing file":
         path.write_text(json.dumps(_bad(kind, _good_model(tmp_path))))   # json writes NaN/Infinity tokens
-    rc, out, err = _main(capsys, "simulate", "--controller", "ann", "--model", path, "--case", "S1",
+    rc, out, err = cli_in_process(capsys, "simulate", "--controller", "ann", "--model", path, "--case", "S1",
                          "--save", tmp_path / "w.npz")
     one_line_error_rc(rc, err)
     assert str(path) in err and not (tmp_path / "w.npz").exists()
@@ -186,7 +175,7 @@ def test_corrupt_model_one_line_exit_2(tmp_path, capsys, kind):
 def test_good_model_file_simulates(tmp_path, capsys):
     path = tmp_path / "ok.json"
     path.write_text(json.dumps(_good_model(tmp_path)))
-    rc, out, err = _main(capsys, "simulate", "--controller", "ann", "--model", path, "--case", "S1",
+    rc, out, err = cli_in_process(capsys, "simulate", "--controller", "ann", "--model", path, "--case", "S1",
                          "--t-end", "0.11", "--json")
     assert rc == 0, err
     assert json.loads(out)["params"]["rotation"] == "paper"
@@ -203,7 +192,7 @@ def test_help_mentions_the_options():
 def test_help_points_to_files_that_exist(capsys):
     """The dataset help names the README section that defines the feature order (there is no DESIGN.md)."""
     from conftest import ROOT
-    rc, out, _ = _main(capsys, "dataset", "--help")
+    rc, out, _ = cli_in_process(capsys, "dataset", "--help")
     flat = " ".join(out.split())
     assert rc == 0 and "DESIGN.md" not in flat and "README.md, section Conventions" in flat
     assert not (ROOT / "DESIGN.md").exists()
@@ -213,7 +202,7 @@ def test_help_points_to_files_that_exist(capsys):
 
 
 def test_train_help_gives_scg_ranges(capsys):
-    rc, out, _ = _main(capsys, "train", "--help")
+    rc, out, _ = cli_in_process(capsys, "train", "--help")
     flat = " ".join(out.split())
     assert "SCG lambda (> 0;" in flat and "SCG sigma (> 0;" in flat
 
@@ -223,7 +212,7 @@ def test_train_help_gives_scg_ranges(capsys):
                                   ("--sigma", "1e-4", "--lambda", "1e-6", "--min-grad", "1e-5")])
 def test_train_accepts_each_optimizers_own_options(tmp_path, capsys, args):
     """The refusals above stop exactly the options of other optimisers: these get to the dataset."""
-    rc, _, err = _main(capsys, "train", "--dataset", tmp_path / "none.npz", *args, "--out", tmp_path / "m.json")
+    rc, _, err = cli_in_process(capsys, "train", "--dataset", tmp_path / "none.npz", *args, "--out", tmp_path / "m.json")
     one_line_error_rc(rc, err)
     assert "not found" in err
 
